@@ -1,0 +1,32 @@
+# Two entry points: `make figures` (the paper's figures) and `make test`.
+# Both create and reuse a local virtual environment in .venv.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed-stamp
+
+.PHONY: figures test test-all lint bench clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e '.[test]'
+	touch $(STAMP)
+
+figures: $(STAMP)
+	$(PY) -m paper_figures --out paper_figures/out
+
+test: $(STAMP)
+	$(PY) -m pytest -q -m "not slow"
+
+test-all: $(STAMP)
+	$(PY) -m pytest -q
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check hosmjax tests experiments paper_figures
+
+bench: $(STAMP)
+	$(PY) -m hosmjax bench
+
+clean:
+	rm -rf $(VENV)

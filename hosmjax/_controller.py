@@ -1,0 +1,119 @@
+r"""Feedback-linearizing controller (paper, equations (12)-(14)).
+
+Inner loop (12): $\bar u = \Delta(x)^{-1} (v - b(x))$.
+
+Outer loop (14), for $k = x, y, z$ and yaw:
+
+$$v_k = y_{dk}'''' - \lambda_3 e_k''' - \lambda_2 e_k'' - \lambda_1 e_k' - \lambda_0 e_k - \hat\xi_k,
+\qquad v_4 = \psi_d'' - \lambda_5 e_\psi' - \lambda_4 e_\psi - \hat\xi_4,$$
+
+with $(\lambda_0..\lambda_3)$ the coefficients of $\prod_i (s - p_i)$ over the four position
+poles and $(\lambda_4, \lambda_5)$ those of the yaw pair; the paper's choice is
+$(s+5)^4$ and $(s+5)^2$, i.e. $(625, 500, 150, 20)$ and $(25, 10)$.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Float
+
+from ._validation import check_range, is_concrete
+
+
+def _f64(x):
+    return jnp.asarray(x, dtype=jnp.float64)
+
+
+def poly_from_poles(poles: ArrayLike) -> Float[Array, " n"]:
+    r"""Coefficients $(c_0, \dots, c_{n-1})$ of the monic $\prod_i (s - p_i) = s^n + c_{n-1}
+    s^{n-1} + \dots + c_0$, lowest order first. Complex poles must come in conjugate pairs."""
+    poles = jnp.asarray(poles)
+    coeffs = jnp.poly(poles)  # highest order first, leading 1
+    return jnp.real(coeffs[1:][::-1]).astype(jnp.float64)
+
+
+def _check_hurwitz(name: str, coeffs) -> None:
+    if not is_concrete(coeffs):
+        return
+    c = np.asarray(coeffs, dtype=np.float64)
+    if c.ndim > 1:
+        for row in c.reshape(-1, c.shape[-1]):
+            _check_hurwitz(name, row)
+        return
+    roots = np.roots(np.concatenate([[1.0], c[::-1]]))
+    if not np.all(np.isfinite(c)) or np.any(roots.real >= 0):
+        raise ValueError(
+            f"{name} must be the coefficients of a Hurwitz polynomial (all roots with "
+            f"negative real part); got coefficients {c.tolist()} with roots {roots.tolist()}"
+        )
+
+
+class ControllerGains(eqx.Module):
+    r"""Outer-loop gains of (14): `position` $= (\lambda_0, \lambda_1, \lambda_2, \lambda_3)$ and
+    `yaw` $= (\lambda_4, \lambda_5)$, lowest order first.
+
+    Both must be coefficients of Hurwitz polynomials (checked for concrete values). Build them
+    from poles with `ControllerGains.from_poles`; the default is the paper's $(s+5)^4$,
+    $(s+5)^2$.
+    """
+
+    position: Float[Array, "*batch 4"] = eqx.field(
+        default=(625.0, 500.0, 150.0, 20.0), converter=_f64
+    )
+    yaw: Float[Array, "*batch 2"] = eqx.field(default=(25.0, 10.0), converter=_f64)
+
+    def __check_init__(self):
+        if self.position.shape[-1:] != (4,):
+            raise ValueError(f"ControllerGains.position must have 4 entries; got {self.position.shape}")
+        if self.yaw.shape[-1:] != (2,):
+            raise ValueError(f"ControllerGains.yaw must have 2 entries; got {self.yaw.shape}")
+        _check_hurwitz("ControllerGains.position", self.position)
+        _check_hurwitz("ControllerGains.yaw", self.yaw)
+
+    @classmethod
+    def from_poles(
+        cls, position_poles: ArrayLike = (-5.0,) * 4, yaw_poles: ArrayLike = (-5.0,) * 2
+    ) -> ControllerGains:
+        """Gains whose error dynamics have the given closed-loop poles (negative real parts)."""
+        pos = np.asarray(position_poles)
+        yaw = np.asarray(yaw_poles)
+        if pos.shape != (4,):
+            raise ValueError(f"position_poles must have 4 entries; got shape {pos.shape}")
+        if yaw.shape != (2,):
+            raise ValueError(f"yaw_poles must have 2 entries; got shape {yaw.shape}")
+        for name, p in (("position_poles", pos), ("yaw_poles", yaw)):
+            check_range(f"real part of {name}", np.real(p), high=0.0)
+        return cls(position=poly_from_poles(pos), yaw=poly_from_poles(yaw))
+
+
+def outer_loop(
+    gains: ControllerGains,
+    error_derivatives: Float[Array, "4 5"],
+    reference_top: Float[Array, "4"],
+    disturbance_estimate: Float[Array, "4"],
+) -> Float[Array, "4"]:
+    r"""The virtual input $v$ of (14).
+
+    `error_derivatives[i, k]` $= e_i^{(k)}$ (rows $x, y, z, \psi$; columns up to order 4,
+    yaw uses columns 0-1 only); `reference_top` $= (x_d'''', y_d'''', z_d'''', \psi_d'')$;
+    `disturbance_estimate` $= \hat\xi$ (the filtered injections, zero to switch it off).
+    """
+    pos = reference_top[:3] - error_derivatives[:3, :4] @ gains.position
+    yaw = reference_top[3] - error_derivatives[3, :2] @ gains.yaw
+    return jnp.concatenate([pos, yaw[None]]) - disturbance_estimate
+
+
+def inner_loop(
+    b: Float[Array, "4"], delta: Float[Array, "4 4"], v: Float[Array, "4"], ok
+) -> Float[Array, "4"]:
+    r"""$\bar u = \Delta^{-1} (v - b)$ (eq. (12)), NaN-free where `ok` is false.
+
+    Where the case is flagged singular, $\Delta$ is replaced by the identity so that no NaN
+    or Inf is produced; the caller freezes such a case.
+    """
+    eye = jnp.eye(4, dtype=delta.dtype)
+    delta_safe = jnp.where(ok, delta, eye)
+    rhs = jnp.where(ok, v - b, jnp.zeros_like(b))
+    return jnp.linalg.solve(delta_safe, rhs)

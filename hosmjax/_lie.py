@@ -1,0 +1,163 @@
+r"""Lie derivatives by automatic differentiation (paper, equations (8)-(12)).
+
+For an input-affine system $x' = f(x) + \sum_j g_j(x) u_j$, $y = h(x)$, the Lie derivative of
+a function $\varphi$ along a field $X$ is $L_X \varphi(x) = \partial\varphi(x)\, X(x)$: one
+forward-mode product `jax.jvp(phi, (x,), (X(x),))`. This module builds
+
+$$L_f^k h(x),\ k = 0..R \qquad\text{and}\qquad L_{g_j} L_f^{k} h(x),\ k = 0..R-1$$
+
+with nested `jax.jvp` (no hand-derived formula), finds the vector relative degree
+$r_i = \min\{k : L_g L_f^{k-1} h_i \ne 0\}$, and returns the terms of the linearizing
+controller: $b_i = L_f^{r_i} h_i$ and $\Delta_{ij} = L_{g_j} L_f^{r_i - 1} h_i$.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from ._model import QuadrotorParams, drift, input_matrix, output
+
+Field = Callable[[Array], Array]
+
+RELATIVE_DEGREE: tuple[int, int, int, int] = (4, 4, 4, 2)
+"""Vector relative degree of the quadrotor's outputs $(x_0, y_0, z_0, \\psi)$ (MODEL.md)."""
+
+
+class LieDerivatives(eqx.Module):
+    r"""All Lie derivatives of the outputs up to order `R`.
+
+    - `along_f[k, i]` $= L_f^k h_i(x)$ for $k = 0..R$.
+    - `along_g[j, k, i]` $= L_{g_j} L_f^k h_i(x)$ for $k = 0..R-1$.
+    """
+
+    along_f: Float[Array, "R1 p"]
+    along_g: Float[Array, "m R p"]
+
+
+def lie_derivatives(
+    f: Field, g: Callable[[Array], Array], h: Field, x: Float[Array, " n"], order: int
+) -> LieDerivatives:
+    r"""$L_f^k h$ ($k \le$ `order`) and $L_{g_j} L_f^k h$ ($k <$ `order`) at `x`.
+
+    `f(x) -> (n,)` drift, `g(x) -> (n, m)` input fields as columns, `h(x) -> (p,)` outputs.
+    The stack $\Phi_k(x) = (h, L_f h, \dots, L_f^k h)$ is built recursively:
+    $\Phi_{k+1} = (\Phi_k, [\partial \Phi_k\, f]_k)$, since the tangent of $\Phi_k$ along $f$ holds
+    every $L_f^{j+1} h$. The final level is differentiated once along $f$ and each $g_j$
+    together (one batched `jvp`).
+    """
+    if order < 1:
+        raise ValueError(f"order must be >= 1; got {order}")
+
+    level = _level(f, h, order - 1)
+
+    def directions(z):
+        return jnp.concatenate([f(z)[None], g(z).T], axis=0)
+
+    vals = level(x)
+    tangents = jax.vmap(lambda v: jax.jvp(level, (x,), (v,))[1])(directions(x))
+    along_f = jnp.concatenate([vals, tangents[0, -1:]], axis=0)
+    return LieDerivatives(along_f=along_f, along_g=tangents[1:])
+
+
+def _level(f: Field, h: Field, k: int) -> Field:
+    r"""The function $x \mapsto (h, L_f h, \dots, L_f^k h)(x)$, shape `(k + 1, p)`."""
+
+    def stack0(z):
+        return h(z)[None]
+
+    def raise_level(level):
+        def nxt(z):
+            vals, tans = jax.jvp(level, (z,), (f(z),))
+            return jnp.concatenate([vals, tans[-1:]], axis=0)
+
+        return nxt
+
+    level = stack0
+    for _ in range(k):
+        level = raise_level(level)
+    return level
+
+
+def flow_derivatives(f: Field, h: Field, x: Float[Array, " n"], order: int) -> Float[Array, "R1 p"]:
+    r"""$(h, L_f h, \dots, L_f^{order} h)(x)$: the time derivatives of $h$ along the flow of `f`.
+
+    For a time-varying field, augment the state with time ($X = (t, x)$, $F = (1, f(t, x))$).
+    """
+    return _level(f, h, order)(x)
+
+
+def relative_degree(
+    f: Field,
+    g: Callable[[Array], Array],
+    h: Field,
+    x: Float[Array, " n"],
+    max_order: int,
+    rtol: float = 1e-9,
+) -> tuple[int, ...]:
+    r"""Vector relative degree at `x`: for each output, the smallest $r_i \le$ `max_order`
+    with $L_g L_f^{r_i - 1} h_i(x) \ne 0$ (relative to the scale of the row).
+
+    Evaluated at a point, or at a batch of points `x` of shape `(N, n)` (one compiled
+    evaluation); then the degree must hold at every point, else `ValueError`. Choose generic
+    points (away from singular configurations). Raises `ValueError` when an output has no
+    relative degree up to `max_order`.
+    """
+    xs = jnp.atleast_2d(x)
+    lie = jax.jit(jax.vmap(lambda z: lie_derivatives(f, g, h, z, max_order)))(xs)
+    along_g = np.abs(np.asarray(lie.along_g))  # (N, m, R, p)
+    scale = np.maximum(np.max(along_g, axis=(1, 2, 3), keepdims=True), 1.0)
+    nonzero_rows = np.max(along_g > rtol * scale, axis=1)  # (N, R, p)
+    degrees = []
+    for i in range(nonzero_rows.shape[2]):
+        first = {int(np.argmax(row[:, i])) if row[:, i].any() else -1 for row in nonzero_rows}
+        if len(first) > 1:
+            raise ValueError(f"output {i} has different relative degrees at the given points")
+        nonzero = [k for k in first if k >= 0]
+        if not nonzero:
+            raise ValueError(f"output {i} has no relative degree <= max_order={max_order}")
+        degrees.append(nonzero[0] + 1)
+    return tuple(degrees)
+
+
+def decoupling_terms(
+    lie: LieDerivatives, degrees: tuple[int, ...]
+) -> tuple[Float[Array, " p"], Float[Array, "p m"]]:
+    r"""Select $b_i = L_f^{r_i} h_i$ and $\Delta_{ij} = L_{g_j} L_f^{r_i - 1} h_i$ (eq. (10)-(11))."""
+    idx = jnp.arange(len(degrees))
+    r = jnp.asarray(degrees)
+    b = lie.along_f[r, idx]
+    delta = lie.along_g[:, r - 1, idx].T
+    return b, delta
+
+
+def quadrotor_lie_derivatives(
+    x: Float[Array, "14"], params: QuadrotorParams, order: int = 4
+) -> LieDerivatives:
+    """`lie_derivatives` for the quadrotor's nominal model (drift, input fields, outputs)."""
+    return lie_derivatives(
+        lambda z: drift(z, params),
+        lambda z: input_matrix(z, params),
+        output,
+        x,
+        order,
+    )
+
+
+@jax.jit
+def lie_terms(
+    x: Float[Array, "14"], params: QuadrotorParams
+) -> tuple[Float[Array, "4"], Float[Array, "4 4"]]:
+    r"""The linearizing terms of the quadrotor at `x` (eq. (8)-(12)):
+
+    $$\operatorname{col}(x_0'''', y_0'''', z_0'''', \psi'') = b(x) + \Delta(x) \bar u,$$
+
+    $b_i = L_f^{r_i} h_i$, $\Delta_{ij} = L_{g_j} L_f^{r_i-1} h_i$, $r = (4, 4, 4, 2)$, all from
+    `jax.jvp` of the nominal model. `x` ordered as `STATE_NAMES`.
+    """
+    return decoupling_terms(quadrotor_lie_derivatives(x, params), RELATIVE_DEGREE)

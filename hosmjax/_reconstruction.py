@@ -1,0 +1,75 @@
+r"""Output-state reconstruction (paper, equations (24)-(27), with MODEL.md's corrections).
+
+From the observer's estimates of acceleration $a = \hat x_3$ and jerk $j = \hat x_4$ per axis,
+the yaw estimate $\hat\psi = \hat x_5$ and rate $\hat x_6$, and the controller's own thrust
+states $(\zeta, \xi)$, the nominal undisturbed model is inverted:
+
+$$\hat\phi = \arcsin\!\Big(\frac{-m (a_x S_\psi - a_y C_\psi)}{\zeta}\Big),\qquad
+\hat\theta = \arcsin\!\Big(\frac{-m (a_x C_\psi + a_y S_\psi)}{\zeta C_{\hat\phi}}\Big)$$
+
+(correction 1: the $1/C_{\hat\phi}$ is inside the arcsin). Their rates are the derivative of
+this map along $(a' = j,\ \psi' = \hat x_6,\ \zeta' = \xi)$, taken with `jax.jvp` rather than
+the paper's hand formulas (25)-(26) (correction 5). Body rates follow from
+$(p, q, r) = M(\hat\theta, \hat\phi)^{-1} (\hat x_6, \hat\theta', \hat\phi')$ (27), and the
+velocity is $\hat x_2$.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float
+
+from ._model import QuadrotorParams, euler_rate_matrix_inverse
+
+
+def _angles(acc_xy, psi, zeta, m):
+    """Arcsin arguments of (24); their magnitude must be below 1."""
+    sp, cp = jnp.sin(psi), jnp.cos(psi)
+    s_phi = -m * (acc_xy[0] * sp - acc_xy[1] * cp) / zeta
+    phi = jnp.arcsin(jnp.clip(s_phi, -1.0, 1.0))
+    s_theta = -m * (acc_xy[0] * cp + acc_xy[1] * sp) / (zeta * jnp.cos(phi))
+    theta = jnp.arcsin(jnp.clip(s_theta, -1.0, 1.0))
+    return jnp.stack([theta, phi]), jnp.stack([s_theta, s_phi])
+
+
+def reconstruct_state(
+    position_estimates: Float[Array, "3 4"],
+    yaw_estimates: Float[Array, "2"],
+    zeta: Float[Array, ""],
+    xi: Float[Array, ""],
+    params: QuadrotorParams,
+    max_sine: float = 1.0 - 1e-9,
+) -> tuple[Float[Array, "14"], Bool[Array, ""]]:
+    r"""The reconstructed extended state $\hat x$ (ordered as `STATE_NAMES`) and a flag that is
+    true where the map is defined ($|\sin| <$ `max_sine` for both angles, $\zeta \ne 0$).
+
+    `position_estimates[k]` $= (\hat x_1, \hat x_2, \hat x_3, \hat x_4)$ for axis $k$ (position,
+    velocity, acceleration, jerk); `yaw_estimates` $= (\hat x_5, \hat x_6)$. Outside the domain
+    the arcsin arguments are clipped (no NaN) and the flag is false.
+    """
+    acc = position_estimates[:2, 2]
+    jerk = position_estimates[:2, 3]
+    psi, psi_dot = yaw_estimates[0], yaw_estimates[1]
+    zeta_safe = jnp.where(zeta == 0.0, 1.0, zeta)
+
+    (angles, sines), (angle_rates, _) = jax.jvp(
+        lambda a, p, z: _angles(a, p, z, params.m),
+        (acc, psi, zeta_safe),
+        (jerk, psi_dot, xi),
+    )
+    theta, phi = angles[0], angles[1]
+    rates = euler_rate_matrix_inverse(theta, phi) @ jnp.stack(
+        [psi_dot, angle_rates[0], angle_rates[1]]
+    )
+    ok = (jnp.max(jnp.abs(sines)) < max_sine) & (zeta != 0.0)
+    x_hat = jnp.concatenate(
+        [
+            position_estimates[:, 0],
+            jnp.stack([psi, theta, phi]),
+            position_estimates[:, 1],
+            rates,
+            jnp.stack([zeta, xi]),
+        ]
+    )
+    return x_hat, ok

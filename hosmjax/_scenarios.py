@@ -1,0 +1,132 @@
+r"""The paper's scenarios (a), (b), (c) of section V, and every choice the paper leaves open.
+
+This module is the one place where those choices are made:
+
+| choice | value | why |
+|---|---|---|
+| parameters | $m = 2$, $I_x = I_y = I_z = 1.2416$, $d = 0.1$, $g = 9.81$ (paper); $C = 0.05$ m | $C$ is not given |
+| reference | `SmoothReference()`: circle of radius 1 m at 0.5 rad/s from the origin, climb to 2 m (time constant 2 s), yaw $0.5 \sin 0.2t$ | not given (Fig. 3 only) |
+| initial plant state | hover at $(0.2, -0.2, 0.1)$ m, $\psi = 0.1$ rad | a displaced start shows the transient |
+| initial estimate | measured outputs, plus $0.05$ m position and $0.1$ m/s velocity error per axis, $0.02$ rad yaw | shows the finite-time convergence of Fig. 4 |
+| horizon, step | 60 s, $dt = 10^{-3}$ s, logged every 10 steps | switches at 10, 20, 40 s; 20 s after the last |
+| observer | paper gains, $L = 1$, explicit Euler | the paper's implied discretization |
+| disturbance filter | first order, time constant 0.05 s | not given |
+| switch-on reading | `"literal"` ($A = a \sin 0.1 t$ for $t \ge t_k$) | MODEL.md's default |
+| plant solver | classical RK4, one step per period | RK4-class |
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from ._disturbances import (
+    READINGS,
+    SwitchedSinusoid,
+    paper_force_disturbance,
+    paper_moment_disturbance,
+)
+from ._model import QuadrotorParams, hover_state
+from ._observer import HOSMObserver
+from ._references import SmoothReference
+from ._simulation import Case, ClosedLoop, SimulationConfig
+from ._validation import check_choice
+
+SCENARIOS = ("a", "b", "c")
+SCENARIO_TITLES = {
+    "a": "(a) no disturbance",
+    "b": "(b) force disturbances A_x, A_y, A_z",
+    "c": "(c) moment disturbances A_p, A_q, A_r",
+}
+
+PAPER_DEFAULTS = dict(
+    initial_position=(0.2, -0.2, 0.1),
+    initial_yaw=0.1,
+    observer_offset=((0.05, 0.1, 0.0, 0.0),) * 3,
+    yaw_offset=(0.02, 0.0),
+    duration=60.0,
+    dt=1e-3,
+    log_every=10,
+    filter_time_constant=0.05,
+    reading="literal",
+)
+"""The open choices, in one dictionary (see the module's table)."""
+
+
+def scenario_disturbance(name: str, reading: str = "literal") -> SwitchedSinusoid:
+    """The disturbance of scenario `name` in `"a"`, `"b"`, `"c"` (a zero-amplitude switched
+    sinusoid for (a), so that the three scenarios stack into one batch)."""
+    check_choice("scenario", name, SCENARIOS)
+    check_choice("reading", reading, READINGS)
+    if name == "b":
+        return paper_force_disturbance(reading)
+    if name == "c":
+        return paper_moment_disturbance(reading)
+    return SwitchedSinusoid(amplitude=0.0, frequency=0.1, switch_time=1e9, reading=reading)
+
+
+def paper_loop(
+    *,
+    discretization: str = "euler",
+    filter_time_constant: float = PAPER_DEFAULTS["filter_time_constant"],
+    derivative_source: str = "observer",
+    inner_state: str = "reconstructed",
+    compensate_disturbance: bool = True,
+) -> ClosedLoop:
+    """The paper's design: nominal parameters, $(s+5)^4$, $(s+5)^2$ gains, the paper's observer,
+    the default reference; the loop options as given."""
+    return ClosedLoop(
+        nominal=QuadrotorParams(),
+        observer=HOSMObserver(
+            filter_time_constant=filter_time_constant, discretization=discretization
+        ),
+        reference=SmoothReference(),
+        derivative_source=derivative_source,
+        inner_state=inner_state,
+        compensate_disturbance=compensate_disturbance,
+    )
+
+
+def paper_case(
+    name: str,
+    *,
+    reading: str = PAPER_DEFAULTS["reading"],
+    params: QuadrotorParams | None = None,
+    noise_std=0.0,
+    seed: int = 0,
+) -> Case:
+    """The plant side of scenario `name`: true parameters (paper's by default), the displaced
+    hover start, the initial estimate offsets, the scenario's disturbance."""
+    params = QuadrotorParams() if params is None else params
+    x0 = hover_state(
+        params, position=PAPER_DEFAULTS["initial_position"], psi=PAPER_DEFAULTS["initial_yaw"]
+    )
+    return Case(
+        params=params,
+        x0=x0,
+        disturbance=scenario_disturbance(name, reading),
+        observer_offset=jnp.asarray(PAPER_DEFAULTS["observer_offset"]),
+        yaw_offset=jnp.asarray(PAPER_DEFAULTS["yaw_offset"]),
+        noise_std=noise_std,
+        key=jax.random.PRNGKey(seed),
+    )
+
+
+def paper_config(
+    *,
+    duration: float = PAPER_DEFAULTS["duration"],
+    dt: float = PAPER_DEFAULTS["dt"],
+    log_every: int = PAPER_DEFAULTS["log_every"],
+    substeps: int = 1,
+) -> SimulationConfig:
+    """Sampling and logging of the paper runs."""
+    return SimulationConfig(dt=dt, duration=duration, log_every=log_every, substeps=substeps)
+
+
+def stack_cases(cases: list[Case]) -> Case:
+    """Stack cases of the same structure into one batched `Case` (leading axis)."""
+    arrays = [eqx.filter(c, eqx.is_array) for c in cases]
+    static = eqx.filter(cases[0], eqx.is_array, inverse=True)
+    stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *arrays)
+    return eqx.combine(stacked, static)

@@ -1,0 +1,468 @@
+r"""The sampled-data closed loop: plant, controller and observer stepped with `lax.scan`.
+
+At each sampling instant $t_k = k\,dt$:
+
+1. the outputs are measured, $y_k = h(x(t_k)) + n_k$ (Gaussian noise, seeded per case);
+2. the controller's output derivatives come from the observer ($\hat y^{(i)}$) or from the
+   true state ($L_f^i h(x)$, the paper's idealised setting);
+3. the outer loop (14) gives $v_k$, the inner loop (12) gives $\bar u_k = \Delta(\hat x)^{-1}
+   (v_k - b(\hat x))$ with $\hat x$ the reconstructed state (24)-(27) or the true one;
+4. the observer is updated with $y_k$ and the known input $v_k$;
+5. the plant is advanced over $[t_k, t_k + dt]$ with $\bar u_k$ held (zero-order hold) by a
+   diffrax solver, the disturbance $A(t, x, w)$ evaluated inside its stages.
+
+Signals are logged every `log_every` steps. A case whose inner loop becomes singular, whose
+state leaves its bounds or becomes non-finite is flagged with a status code and frozen from
+that step on, so it can never corrupt the other cases of a `vmap`-ed batch.
+"""
+
+from __future__ import annotations
+
+import math
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float, Int
+
+from ._controller import ControllerGains, inner_loop, outer_loop
+from ._disturbances import AbstractDisturbance, NoDisturbance
+from ._lie import RELATIVE_DEGREE, decoupling_terms, flow_derivatives, quadrotor_lie_derivatives
+from ._model import (
+    QuadrotorParams,
+    hover_state,
+    output,
+    quadrotor_rhs,
+    rotor_forces,
+)
+from ._observer import HOSMObserver, ObserverState
+from ._reconstruction import reconstruct_state
+from ._references import AbstractReference, SmoothReference
+from ._validation import check_choice, check_range
+
+STATUS_OK = 0
+STATUS_DIVERGED = 1
+STATUS_SINGULAR = 2
+STATUS_TILT = 3
+STATUS_NAN = 4
+STATUS_NAMES = ("ok", "diverged", "singular", "tilt_limit", "nan")
+
+DERIVATIVE_SOURCES = ("observer", "true")
+INNER_STATES = ("reconstructed", "true")
+
+
+# --------------------------------------------------------------------------------------
+# Solver
+# --------------------------------------------------------------------------------------
+_rk4_tableau = diffrax.ButcherTableau(
+    a_lower=(np.array([0.5]), np.array([0.0, 0.5]), np.array([0.0, 0.0, 1.0])),
+    b_sol=np.array([1 / 6, 1 / 3, 1 / 3, 1 / 6]),
+    b_error=np.array([1 / 6 - 1.0, 1 / 3, 1 / 3, 1 / 6]),
+    c=np.array([0.5, 0.5, 1.0]),
+)
+
+
+class RK4(diffrax.AbstractERK):
+    """The classical fourth-order Runge-Kutta method as a diffrax Butcher tableau (diffrax has
+    no built-in classical RK4); its embedded error estimate is against explicit Euler."""
+
+    tableau = _rk4_tableau
+    interpolation_cls = diffrax.ThirdOrderHermitePolynomialInterpolation.from_k
+
+    def order(self, terms):
+        del terms
+        return 4
+
+
+# --------------------------------------------------------------------------------------
+# Plant
+# --------------------------------------------------------------------------------------
+class PlantArgs(eqx.Module):
+    """The `args` of the plant's vector field: true parameters, disturbance, held wind."""
+
+    params: QuadrotorParams
+    disturbance: AbstractDisturbance
+    wind: Float[Array, "3"]
+
+
+def plant_dynamics(
+    t: Float[Array, ""], x: Float[Array, "14"], u: Float[Array, "4"], args: PlantArgs
+) -> Float[Array, "14"]:
+    r"""The true plant $x' = F(t, x, \bar u)$ with $A = $ `args.disturbance(t, x, args.wind)`:
+    the package's one dynamics signature `f(t, x, u, args)`."""
+    A = args.disturbance(t, x, args.wind)
+    return quadrotor_rhs(x, u, A, args.params)
+
+
+def _vector_field(t, x, args):
+    u, plant_args = args
+    return plant_dynamics(t, x, u, plant_args)
+
+
+_TERM = diffrax.ODETerm(_vector_field)
+
+
+def plant_step(
+    solver: diffrax.AbstractSolver,
+    x: Float[Array, "14"],
+    u: Float[Array, "4"],
+    t0: Float[Array, ""],
+    dt: float,
+    args: PlantArgs,
+    substeps: int = 1,
+) -> Float[Array, "14"]:
+    """Advance the plant over one control period with the input held, in `substeps` fixed
+    steps of `solver` (diffrax's `solver.step`)."""
+    h = dt / substeps
+    for i in range(substeps):
+        ta = t0 + i * h
+        tb = ta + h
+        state = solver.init(_TERM, ta, tb, x, (u, args))
+        x, _, _, _, _ = solver.step(_TERM, ta, tb, x, (u, args), state, made_jump=False)
+    return x
+
+
+def true_output_derivatives(
+    t: Float[Array, ""], x: Float[Array, "14"], u: Float[Array, "4"], args: PlantArgs
+) -> Float[Array, "5 4"]:
+    r"""$y^{(k)}(t)$, $k = 0..4$, of the true disturbed plant at the applied input, by nested
+    `jax.jvp` along the time-augmented field $(1, F(t, x, \bar u))$ (MODEL.md: ground truth).
+
+    Row 4 for yaw is $\psi''''$; the lumped disturbance uses $\psi''$ (row 2)."""
+
+    def field(tx):
+        return jnp.concatenate([jnp.ones(1, tx.dtype), plant_dynamics(tx[0], tx[1:], u, args)])
+
+    tx = jnp.concatenate([jnp.atleast_1d(t), x])
+    return flow_derivatives(field, lambda tx_: output(tx_[1:]), tx, 4)
+
+
+def _top_derivative(derivs: Float[Array, "5 4"]) -> Float[Array, "4"]:
+    """$(x_0'''', y_0'''', z_0'''', \\psi'')$ from rows of derivatives."""
+    return jnp.concatenate([derivs[4, :3], derivs[2, 3:4]])
+
+
+# --------------------------------------------------------------------------------------
+# Configuration
+# --------------------------------------------------------------------------------------
+class ClosedLoop(eqx.Module):
+    r"""The controller-observer design and the loop's options (what a study holds fixed or
+    tunes).
+
+    **Fields**
+
+    - `nominal`: the controller's model parameters (the Lie terms and reconstruction use
+      them; the plant's true parameters live in `Case`).
+    - `controller`: outer-loop gains $\lambda$ (`ControllerGains`).
+    - `observer`: the HOSM observer (`HOSMObserver`).
+    - `reference`: the reference trajectory.
+    - `derivative_source` (static): `"observer"` (practical) or `"true"` ($L_f^k h$ at the
+      true state, idealised).
+    - `inner_state` (static): `"reconstructed"` ((24)-(27) from the estimates) or `"true"`.
+    - `compensate_disturbance` (static): subtract the filtered injections $\hat\xi$ in (14).
+    - `zeta_min` [N] $> 0$: thrust below which $\Delta$ counts as singular (default 0.1).
+    - `cos_min` in $(0, 1)$: $\cos\theta$ or $\cos\phi$ of the inner-loop state below which
+      $\Delta$ counts as singular (default 0.01, about 89.4 deg).
+    - `tilt_limit` [rad] in $(0, \pi/2]$: true roll or pitch beyond it fails the case
+      (default 1.4).
+    - `divergence_bound` [m] $> 0$: tracking error beyond it fails the case (default 100).
+    """
+
+    nominal: QuadrotorParams = QuadrotorParams()
+    controller: ControllerGains = ControllerGains()
+    observer: HOSMObserver = HOSMObserver()
+    reference: AbstractReference = SmoothReference()
+    derivative_source: str = eqx.field(default="observer", static=True)
+    inner_state: str = eqx.field(default="reconstructed", static=True)
+    compensate_disturbance: bool = eqx.field(default=True, static=True)
+    zeta_min: Float[Array, ""] = eqx.field(default=0.1, converter=jnp.asarray)
+    cos_min: Float[Array, ""] = eqx.field(default=0.01, converter=jnp.asarray)
+    tilt_limit: Float[Array, ""] = eqx.field(default=1.4, converter=jnp.asarray)
+    divergence_bound: Float[Array, ""] = eqx.field(default=100.0, converter=jnp.asarray)
+
+    def __check_init__(self):
+        check_choice("ClosedLoop.derivative_source", self.derivative_source, DERIVATIVE_SOURCES)
+        check_choice("ClosedLoop.inner_state", self.inner_state, INNER_STATES)
+        check_range("ClosedLoop.zeta_min", self.zeta_min, low=0.0)
+        check_range("ClosedLoop.cos_min", self.cos_min, low=0.0, high=1.0)
+        check_range(
+            "ClosedLoop.tilt_limit", self.tilt_limit, low=0.0, high=math.pi / 2,
+            high_inclusive=True,
+        )  # fmt: skip
+        check_range("ClosedLoop.divergence_bound", self.divergence_bound, low=0.0)
+
+
+class Case(eqx.Module):
+    r"""One simulated case: what varies between the cases of a batch.
+
+    - `params`: the true plant's parameters.
+    - `x0`: initial extended state (14,).
+    - `disturbance`: aerodynamic disturbance $A(t, x, w)$.
+    - `observer_offset`: initial estimation error of the position observers (3, 4), rows
+      $x, y, z$, columns position..jerk; `yaw_offset` (2,) likewise for $(\psi, \psi')$.
+    - `noise_std`: standard deviation of the measurement noise on $(x_0, y_0, z_0, \psi)$
+      [m, m, m, rad], $\ge 0$.
+    - `key`: PRNG key (`jax.random.PRNGKey`) for the noise.
+    """
+
+    params: QuadrotorParams = QuadrotorParams()
+    x0: Float[Array, "14"] = eqx.field(default=None)
+    disturbance: AbstractDisturbance = NoDisturbance()
+    observer_offset: Float[Array, "3 4"] = eqx.field(
+        default=0.0, converter=lambda v: jnp.broadcast_to(jnp.asarray(v, jnp.float64), (3, 4))
+    )
+    yaw_offset: Float[Array, "2"] = eqx.field(
+        default=0.0, converter=lambda v: jnp.broadcast_to(jnp.asarray(v, jnp.float64), (2,))
+    )
+    noise_std: Float[Array, "4"] = eqx.field(
+        default=0.0, converter=lambda v: jnp.broadcast_to(jnp.asarray(v, jnp.float64), (4,))
+    )
+    key: Array = eqx.field(default=None)
+
+    def __post_init__(self):
+        if self.x0 is None:
+            object.__setattr__(self, "x0", hover_state(self.params))
+        else:
+            object.__setattr__(self, "x0", jnp.asarray(self.x0, jnp.float64))
+        if self.key is None:
+            object.__setattr__(self, "key", jax.random.PRNGKey(0))
+
+    def __check_init__(self):
+        if self.x0.shape[-1:] != (14,):
+            raise ValueError(f"Case.x0 must have 14 entries; got shape {self.x0.shape}")
+        check_range("Case.noise_std", self.noise_std, low=0.0, low_inclusive=True)
+
+
+class SimulationConfig(eqx.Module):
+    r"""Sampling and logging (all static: changing them recompiles).
+
+    - `dt` [s] $> 0$: control and observer sampling period (default 1e-3).
+    - `duration` [s] $> 0$: a whole number of `dt * log_every` (default 60).
+    - `log_every` $\ge 1$: log one sample every `log_every` steps (default 10).
+    - `solver`: a diffrax solver for the plant over each period (default `RK4()`).
+    - `substeps` $\ge 1$: plant steps per control period (default 1).
+    """
+
+    dt: float = eqx.field(default=1e-3, static=True)
+    duration: float = eqx.field(default=60.0, static=True)
+    log_every: int = eqx.field(default=10, static=True)
+    solver: diffrax.AbstractSolver = eqx.field(default_factory=RK4, static=True)
+    substeps: int = eqx.field(default=1, static=True)
+
+    def __check_init__(self):
+        check_range("SimulationConfig.dt", self.dt, low=0.0)
+        check_range("SimulationConfig.duration", self.duration, low=0.0)
+        check_range("SimulationConfig.log_every", self.log_every, low=1, low_inclusive=True)
+        check_range("SimulationConfig.substeps", self.substeps, low=1, low_inclusive=True)
+        block = self.dt * self.log_every
+        n = self.duration / block
+        if abs(n - round(n)) > 1e-6 * max(1.0, n):
+            raise ValueError(
+                "SimulationConfig.duration must be a whole number of dt * log_every = "
+                f"{block:g} s; got duration={self.duration:g}"
+            )
+
+    @property
+    def n_logs(self) -> int:
+        """Number of logged samples."""
+        return int(round(self.duration / (self.dt * self.log_every)))
+
+    @property
+    def n_steps(self) -> int:
+        """Number of control periods."""
+        return self.n_logs * self.log_every
+
+
+# --------------------------------------------------------------------------------------
+# Results
+# --------------------------------------------------------------------------------------
+class Signals(eqx.Module):
+    r"""Signals at one sampling instant (logged with a leading time axis).
+
+    - `t` [s]; `state` true $x$ (14); `reference` $y_d^{(k)}$ (5, 4);
+    - `true_derivatives` $y^{(k)}$ of the true plant (5, 4); `estimates` $\hat y^{(k)}$ used by
+      the controller (4, 5) (rows $x, y, z, \psi$);
+    - `tracking_error` $e = y - y_d$ (4); `virtual_input` $v$ (4); `inputs` $\bar u$ (4);
+      `controls` $(u_1 = \zeta, u_2, u_3, u_4)$; `rotor_forces` $F_{1..4}$ [N];
+    - `injections` raw $(z_4^{x,y,z}, z_6)$; `disturbance_estimate` $\hat\xi$ (4);
+      `lumped_disturbance` $\xi_d = y^{(r)} - v$ (4);
+    - `inner_state` the state the inner loop used (14); `status` of the case.
+    """
+
+    t: Float[Array, ""]
+    state: Float[Array, "14"]
+    reference: Float[Array, "5 4"]
+    true_derivatives: Float[Array, "5 4"]
+    estimates: Float[Array, "4 5"]
+    tracking_error: Float[Array, "4"]
+    virtual_input: Float[Array, "4"]
+    inputs: Float[Array, "4"]
+    controls: Float[Array, "4"]
+    rotor_forces: Float[Array, "4"]
+    injections: Float[Array, "4"]
+    disturbance_estimate: Float[Array, "4"]
+    lumped_disturbance: Float[Array, "4"]
+    inner_state: Float[Array, "14"]
+    status: Int[Array, ""]
+
+
+class LoopState(eqx.Module):
+    """The scan carry: true plant state, observer state, status and failure time."""
+
+    x: Float[Array, "14"]
+    observer: ObserverState
+    status: Int[Array, ""]
+    fail_time: Float[Array, ""]
+
+
+class SimulationResult(eqx.Module):
+    """A simulated case (or batch): the logged `trajectory` (a `Signals` with a time axis),
+    the `final` loop state, the final `status` code and the `fail_time` (inf if none)."""
+
+    trajectory: Signals
+    final: LoopState
+    status: Int[Array, ""]
+    fail_time: Float[Array, ""]
+
+
+# --------------------------------------------------------------------------------------
+# The loop
+# --------------------------------------------------------------------------------------
+def _measure(case: Case, x, k):
+    noise = case.noise_std * jax.random.normal(jax.random.fold_in(case.key, k), (4,))
+    return output(x) + noise
+
+
+def control_step(
+    loop: ClosedLoop, case: Case, config: SimulationConfig, carry: LoopState, k, log: bool
+):
+    """One sampling period of the closed loop; returns the new carry and, when `log`, the
+    `Signals` at $t_k$ (else `None`)."""
+    dt = config.dt
+    t = jnp.asarray(k, jnp.float64) * dt
+    x, obs = carry.x, carry.observer
+    yd = loop.reference.derivatives(t, 4)  # (5, 4)
+    y_meas = _measure(case, x, k)
+
+    if loop.derivative_source == "true":
+        lie_true = quadrotor_lie_derivatives(x, loop.nominal)
+        y_est = jnp.concatenate([lie_true.along_f[:4].T, jnp.zeros((4, 1), x.dtype)], axis=1)
+        y_est = y_est.at[3, 2:].set(0.0)
+    else:
+        y_est = obs.output_derivatives()
+    err = y_est - yd.T
+    err = err.at[3, 2:].set(0.0)
+    zf = obs.filtered if loop.compensate_disturbance else jnp.zeros(4, x.dtype)
+    v = outer_loop(loop.controller, err, _top_derivative(yd), zf)
+
+    if loop.inner_state == "true":
+        x_in, rec_ok = x, jnp.asarray(True)
+    else:
+        x_in, rec_ok = reconstruct_state(obs.position, obs.yaw, x[12], x[13], loop.nominal)
+    b, delta = decoupling_terms(quadrotor_lie_derivatives(x_in, loop.nominal), RELATIVE_DEGREE)
+    ok = (
+        rec_ok
+        & (jnp.abs(x_in[12]) > loop.zeta_min)
+        & (jnp.cos(x_in[4]) > loop.cos_min)
+        & (jnp.cos(x_in[5]) > loop.cos_min)
+        & jnp.all(jnp.isfinite(delta))
+        & jnp.all(jnp.isfinite(b))
+    )
+    ubar = inner_loop(b, delta, v, ok)
+
+    obs_new, raw = loop.observer.step(obs, y_meas, v, dt)
+    args = PlantArgs(params=case.params, disturbance=case.disturbance, wind=jnp.zeros(3))
+    x_new = plant_step(config.solver, x, ubar, t, dt, args, config.substeps)
+
+    e_now = output(x) - yd[0]
+    finite = jnp.all(jnp.isfinite(x_new)) & jnp.all(jnp.isfinite(ubar))
+    tilt = jnp.maximum(jnp.abs(x_new[4]), jnp.abs(x_new[5]))
+    diverged = jnp.max(jnp.abs(e_now[:3])) > loop.divergence_bound
+    new_status = jnp.select(
+        [~finite, ~ok, tilt > loop.tilt_limit, diverged],
+        [STATUS_NAN, STATUS_SINGULAR, STATUS_TILT, STATUS_DIVERGED],
+        STATUS_OK,
+    ).astype(jnp.int32)
+    running = carry.status == STATUS_OK
+    advance = running & (new_status == STATUS_OK)
+    next_carry = LoopState(
+        x=jnp.where(advance, x_new, x),
+        observer=jax.tree_util.tree_map(lambda a, b_: jnp.where(advance, a, b_), obs_new, obs),
+        status=jnp.where(running, new_status, carry.status),
+        fail_time=jnp.where(running & (new_status != STATUS_OK), t, carry.fail_time),
+    )
+    if not log:
+        return next_carry, None
+
+    true_der = true_output_derivatives(t, x, ubar, args)
+    controls = jnp.concatenate([x[12:13], ubar[1:]])
+    signals = Signals(
+        t=t,
+        state=x,
+        reference=yd,
+        true_derivatives=true_der,
+        estimates=y_est,
+        tracking_error=e_now,
+        virtual_input=v,
+        inputs=ubar,
+        controls=controls,
+        rotor_forces=rotor_forces(controls, case.params),
+        injections=raw,
+        disturbance_estimate=obs.filtered,
+        lumped_disturbance=_top_derivative(true_der) - v,
+        inner_state=x_in,
+        status=next_carry.status,
+    )
+    return next_carry, signals
+
+
+def initial_state(loop: ClosedLoop, case: Case) -> LoopState:
+    """The carry at $t = 0$: the case's plant state and the observer started from the
+    noise-free initial measurement plus the case's estimate offsets."""
+    obs = loop.observer.init(output(case.x0), case.observer_offset, case.yaw_offset)
+    return LoopState(
+        x=case.x0,
+        observer=obs,
+        status=jnp.asarray(STATUS_OK, jnp.int32),
+        fail_time=jnp.asarray(jnp.inf, jnp.float64),
+    )
+
+
+def simulate(loop: ClosedLoop, case: Case, config: SimulationConfig) -> SimulationResult:
+    """Simulate one case (pure; `jax.jit`/`jax.vmap` it, or use `simulate_batch`)."""
+    every = config.log_every
+
+    def block(carry, i):
+        k0 = i * every
+        carry, signals = control_step(loop, case, config, carry, k0, log=True)
+
+        def inner(c, k):
+            return control_step(loop, case, config, c, k, log=False)[0], None
+
+        if every > 1:
+            carry, _ = jax.lax.scan(inner, carry, k0 + jnp.arange(1, every))
+        return carry, signals
+
+    carry0 = initial_state(loop, case)
+    final, traj = jax.lax.scan(block, carry0, jnp.arange(config.n_logs))
+    return SimulationResult(
+        trajectory=traj, final=final, status=final.status, fail_time=final.fail_time
+    )
+
+
+@eqx.filter_jit
+def _simulate_batch(loop, cases, config, loop_axis):
+    return jax.vmap(simulate, in_axes=(loop_axis, 0, None))(loop, cases, config)
+
+
+def simulate_batch(
+    loop: ClosedLoop,
+    cases: Case,
+    config: SimulationConfig,
+    batch_loop: bool = False,
+) -> SimulationResult:
+    """Simulate a batch of cases (every array leaf of `cases` has a leading batch axis) in
+    one jitted, vmapped call. With `batch_loop=True` the design `loop` is batched too."""
+    return _simulate_batch(loop, cases, config, 0 if batch_loop else None)

@@ -1,0 +1,57 @@
+"""Boundary validation helpers: clear `ValueError`s naming the field and its allowed range.
+
+Checks run only on concrete values; under `jit`, `vmap` or `grad` the values are tracers and
+the checks are skipped (per-case status codes take over inside the loop).
+"""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+
+
+def is_concrete(value) -> bool:
+    """True when `value` holds data (not a JAX tracer)."""
+    return not isinstance(value, jax.core.Tracer)
+
+
+def check_range(
+    name: str,
+    value,
+    *,
+    low: float | None = None,
+    high: float | None = None,
+    low_inclusive: bool = False,
+    high_inclusive: bool = False,
+) -> None:
+    """Raise `ValueError` unless every element of `value` lies in the stated interval.
+
+    The message names the field, the allowed range and the offending value.
+    """
+    if not is_concrete(value):
+        return
+    arr = np.asarray(value, dtype=np.float64)
+    lo_b = "[" if low_inclusive else "("
+    hi_b = "]" if high_inclusive else ")"
+    rng = f"{lo_b}{'-inf' if low is None else low}, {'inf' if high is None else high}{hi_b}"
+    bad = ~np.isfinite(arr)
+    if low is not None:
+        bad |= (arr < low) if low_inclusive else (arr <= low)
+    if high is not None:
+        bad |= (arr > high) if high_inclusive else (arr >= high)
+    if np.any(bad):
+        offending = arr[bad].ravel()[:3]
+        raise ValueError(f"{name} must lie in {rng}; got {offending.tolist()}")
+
+
+def check_choice(name: str, value, allowed) -> None:
+    """Raise `ValueError` unless `value` is one of `allowed`."""
+    if value not in allowed:
+        raise ValueError(f"{name} must be one of {sorted(allowed)}; got {value!r}")
+
+
+def check_shape(name: str, value, shape: tuple[int, ...]) -> None:
+    """Raise `ValueError` unless the trailing dimensions of `value` equal `shape`."""
+    got = tuple(np.shape(value))
+    if got[len(got) - len(shape) :] != shape or len(got) < len(shape):
+        raise ValueError(f"{name} must have trailing shape {shape}; got shape {got}")

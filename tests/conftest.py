@@ -1,0 +1,6 @@
+"""Test configuration: float64 and strict dtype promotion for every test."""
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_numpy_dtype_promotion", "strict")

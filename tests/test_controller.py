@@ -1,0 +1,56 @@
+"""Outer-loop gains from poles, the outer and inner loops."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import hosmjax as hj
+
+
+def test_paper_gains_from_poles():
+    g = hj.ControllerGains.from_poles()
+    np.testing.assert_allclose(g.position, [625.0, 500.0, 150.0, 20.0])
+    np.testing.assert_allclose(g.yaw, [25.0, 10.0])
+    default = hj.ControllerGains()
+    np.testing.assert_allclose(default.position, g.position)
+
+
+def test_complex_conjugate_poles_accepted():
+    g = hj.ControllerGains.from_poles(
+        position_poles=[-2 + 1j, -2 - 1j, -3.0, -4.0], yaw_poles=[-1 + 2j, -1 - 2j]
+    )
+    expected = np.real(np.poly([-2 + 1j, -2 - 1j, -3.0, -4.0]))[1:][::-1]
+    np.testing.assert_allclose(g.position, expected, rtol=1e-14)
+    np.testing.assert_allclose(g.yaw, [5.0, 2.0], rtol=1e-14)
+
+
+def test_non_hurwitz_rejected_with_field_name():
+    with pytest.raises(ValueError, match="position_poles"):
+        hj.ControllerGains.from_poles(position_poles=[-1.0, -2.0, 0.5, -1.0])
+    with pytest.raises(ValueError, match="ControllerGains.yaw"):
+        hj.ControllerGains(yaw=(-1.0, 2.0))
+    with pytest.raises(ValueError, match="yaw_poles must have 2"):
+        hj.ControllerGains.from_poles(yaw_poles=[-1.0])
+
+
+def test_outer_loop_formula():
+    g = hj.ControllerGains()
+    e = jnp.arange(20.0).reshape(4, 5) * 0.01
+    top = jnp.array([1.0, 2.0, 3.0, 4.0])
+    zf = jnp.array([0.1, -0.2, 0.3, -0.4])
+    v = hj.outer_loop(g, e, top, zf)
+    l = np.array([625.0, 500.0, 150.0, 20.0])
+    for k in range(3):
+        assert np.isclose(v[k], top[k] - np.dot(l, e[k, :4]) - zf[k])
+    assert np.isclose(v[3], top[3] - 25.0 * e[3, 0] - 10.0 * e[3, 1] - zf[3])
+
+
+def test_inner_loop_inverts_and_is_nan_free_when_flagged():
+    x = hj.hover_state(hj.QuadrotorParams()).at[4].set(0.2).at[5].set(-0.1)
+    b, delta = hj.lie_terms(x, hj.QuadrotorParams())
+    v = jnp.array([0.5, -0.2, 0.1, 0.3])
+    u = hj.inner_loop(b, delta, v, jnp.asarray(True))
+    np.testing.assert_allclose(b + delta @ u, v, atol=1e-12)
+    singular = jnp.zeros((4, 4))
+    u_bad = hj.inner_loop(b, singular, v, jnp.asarray(False))
+    assert np.all(np.isfinite(u_bad))

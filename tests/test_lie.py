@@ -1,0 +1,117 @@
+"""Lie derivatives from AD against an independent symbolic derivation (sympy)."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import sympy as sp
+
+import hosmjax as hj
+
+
+@functools.cache
+def _symbolic_terms():
+    """b(x) and Delta(x) of the quadrotor by symbolic differentiation of MODEL.md's model."""
+    X = sp.symbols("x0 y0 z0 psi theta phi u0 v0 w0 p q r zeta xi")
+    m, Ix, Iy, Iz, d, g = sp.symbols("m Ix Iy Iz d g", positive=True)
+    x0, y0, z0, psi, th, ph, u0, v0, w0, p, q, r, ze, xi = X
+    S, C, T = sp.sin, sp.cos, sp.tan
+    M = sp.Matrix(
+        [[0, S(ph) / C(th), C(ph) / C(th)], [0, C(ph), -S(ph)], [1, S(ph) * T(th), C(ph) * T(th)]]
+    )
+    eta = M * sp.Matrix([p, q, r])
+    acc = sp.Matrix(
+        [
+            -(C(ph) * C(psi) * S(th) + S(ph) * S(psi)) * ze / m,
+            -(C(ph) * S(th) * S(psi) - C(psi) * S(ph)) * ze / m,
+            g - C(th) * C(ph) * ze / m,
+        ]
+    )
+    J = sp.diag(Ix, Iy, Iz)
+    w = sp.Matrix([p, q, r])
+    wd = J.inv() * (-w.cross(J * w))
+    f = sp.Matrix([u0, v0, w0, *eta, *acc, *wd, xi, 0])
+    G = sp.zeros(14, 4)
+    G[13, 0], G[9, 1], G[10, 2], G[11, 3] = 1, d / Ix, d / Iy, 1 / Iz
+    xv = sp.Matrix(X)
+
+    def lie(expr, field):
+        return (sp.Matrix([expr]).jacobian(xv) * field)[0]
+
+    b, D = [], []
+    for hi, ri in zip([x0, y0, z0, psi], [4, 4, 4, 2], strict=True):
+        e = hi
+        for _ in range(ri - 1):
+            e = lie(e, f)
+        b.append(lie(e, f))
+        D.append([lie(e, G[:, j]) for j in range(4)])
+    fn = sp.lambdify([X, (m, Ix, Iy, Iz, d, g)], [b, D], modules="numpy", cse=True)
+    return lambda x, prm: tuple(np.asarray(a, dtype=np.float64) for a in fn(x, prm))
+
+
+def _random_states(n, seed=0):
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(-1.0, 1.0, size=(n, 14))
+    x[:, 4:6] *= 1.2  # angles up to about 69 degrees
+    x[:, 12] = rng.uniform(5.0, 40.0, size=n)
+    return x
+
+
+PARAMS = hj.QuadrotorParams(m=1.7, Ix=0.93, Iy=1.31, Iz=2.05, d=0.13, g=9.81)
+
+
+def test_relative_degree_is_4_4_4_2():
+    r = hj.relative_degree(
+        lambda z: hj.drift(z, PARAMS),
+        lambda z: hj.input_matrix(z, PARAMS),
+        hj.output,
+        jnp.asarray(_random_states(16, seed=1)),
+        max_order=4,
+    )
+    assert r == (4, 4, 4, 2)
+
+
+def test_lie_terms_match_symbolic_derivation():
+    sym = _symbolic_terms()
+    prm = (1.7, 0.93, 1.31, 2.05, 0.13, 9.81)
+    xs = _random_states(20, seed=2)
+    b_ad, d_ad = jax.jit(jax.vmap(lambda x: hj.lie_terms(x, PARAMS)))(jnp.asarray(xs))
+    for i, x in enumerate(xs):
+        b_sym, d_sym = sym(x, prm)
+        scale_b = np.max(np.abs(b_sym))
+        scale_d = np.max(np.abs(d_sym))
+        np.testing.assert_allclose(b_ad[i], b_sym, rtol=0, atol=1e-10 * scale_b)
+        np.testing.assert_allclose(d_ad[i], d_sym, rtol=0, atol=1e-10 * scale_d)
+
+
+def test_decoupling_matrix_singular_at_zero_thrust():
+    x = jnp.asarray(_random_states(1, seed=3)[0]).at[12].set(0.0)
+    _, delta = hj.lie_terms(x, PARAMS)
+    assert abs(float(jnp.linalg.det(delta))) < 1e-12
+
+
+def test_generic_lie_derivatives_on_a_linear_system():
+    """For x' = A x + B u, y = C x: L_f^k h = C A^k x and L_g L_f^k h = C A^k B."""
+    rng = np.random.default_rng(4)
+    A = jnp.asarray(rng.normal(size=(5, 5)))
+    B = jnp.asarray(rng.normal(size=(5, 2)))
+    Cm = jnp.asarray(rng.normal(size=(2, 5)))
+    x = jnp.asarray(rng.normal(size=5))
+    lie = hj.lie_derivatives(lambda z: A @ z, lambda z: B, lambda z: Cm @ z, x, 3)
+    for k in range(4):
+        np.testing.assert_allclose(
+            lie.along_f[k], Cm @ np.linalg.matrix_power(A, k) @ x, rtol=1e-12
+        )
+    for k in range(3):
+        np.testing.assert_allclose(
+            lie.along_g[:, k, :].T, Cm @ np.linalg.matrix_power(A, k) @ B, rtol=1e-12
+        )
+
+
+def test_relative_degree_rejects_missing_degree():
+    with pytest.raises(ValueError, match="no relative degree"):
+        hj.relative_degree(
+            lambda z: jnp.zeros(2), lambda z: jnp.zeros((2, 1)), lambda z: z[:1], jnp.ones(2), 3
+        )

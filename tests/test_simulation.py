@@ -1,0 +1,166 @@
+"""The sampled-data closed loop: error dynamics, batching, per-case status."""
+
+import diffrax
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import hosmjax as hj
+
+TRUE_LOOP = hj.paper_loop(derivative_source="true", inner_state="true", compensate_disturbance=False)
+
+
+def _linear_error_solution(loop, x0, ts):
+    """Adaptive diffrax solution of e'''' + l3 e''' + ... + l0 e = 0 (and the yaw pair) from the
+    initial error derivatives of the true state."""
+    lie = hj.quadrotor_lie_derivatives(x0, loop.nominal)
+    yd = loop.reference.derivatives(jnp.zeros(()), 4)
+    e0 = lie.along_f[:4].T - yd[:4].T  # (4 outputs, orders 0..3)
+    lp, ly = loop.controller.position, loop.controller.yaw
+
+    def field(t, y, args):
+        pos, yaw = y
+        pos_top = -(pos @ lp)
+        yaw_top = -(yaw @ ly)
+        return (
+            jnp.concatenate([pos[:, 1:], pos_top[:, None]], axis=1),
+            jnp.stack([yaw[1], yaw_top]),
+        )
+
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(field),
+        diffrax.Dopri8(),
+        t0=0.0,
+        t1=float(ts[-1]),
+        dt0=1e-3,
+        y0=(e0[:3], e0[3, :2]),
+        saveat=diffrax.SaveAt(ts=jnp.asarray(ts)),
+        stepsize_controller=diffrax.PIDController(rtol=1e-12, atol=1e-14),
+        max_steps=100_000,
+    )
+    pos, yaw = sol.ys
+    return jnp.concatenate([pos[:, :, 0], yaw[:, :1]], axis=1)
+
+
+def _deviation(dt):
+    case = hj.paper_case("a")
+    every = int(round(0.01 / dt))
+    cfg = hj.SimulationConfig(dt=dt, duration=3.0, log_every=every)
+    res = hj.simulate_batch(TRUE_LOOP, hj.stack_cases([case]), cfg)
+    traj = res.trajectory
+    e_sim = np.asarray(traj.tracking_error[0])
+    e_lin = np.asarray(_linear_error_solution(TRUE_LOOP, case.x0, traj.t[0]))
+    return np.max(np.abs(e_sim - e_lin)), np.max(np.abs(e_lin))
+
+
+def test_true_state_error_follows_linear_dynamics_first_order_in_dt():
+    dev2, scale = _deviation(1e-2)
+    dev3, _ = _deviation(1e-3)
+    order = np.log10(dev2 / dev3)
+    # zero-order hold: the deviation is first order in dt and small against the error itself
+    assert 0.85 < order < 1.15, (dev2, dev3, order)
+    assert dev3 < 2e-3 * scale
+
+
+@pytest.mark.slow
+def test_true_state_error_dynamics_at_1e_4():
+    dev3, _ = _deviation(1e-3)
+    dev4, _ = _deviation(1e-4)
+    assert 0.85 < np.log10(dev3 / dev4) < 1.15
+
+
+def _perturbed_cases(n, seed=0, singular=None):
+    rng = np.random.default_rng(seed)
+    cases = []
+    for i in range(n):
+        params = hj.QuadrotorParams(
+            m=2.0 * (1 + 0.1 * rng.uniform(-1, 1)),
+            Ix=1.2416 * (1 + 0.2 * rng.uniform(-1, 1)),
+            Iy=1.2416 * (1 + 0.2 * rng.uniform(-1, 1)),
+            Iz=1.2416 * (1 + 0.2 * rng.uniform(-1, 1)),
+        )
+        case = hj.paper_case("c", params=params)
+        if i == singular:
+            case = hj.Case(
+                params=params, x0=case.x0.at[12].set(0.0), disturbance=case.disturbance
+            )
+        cases.append(case)
+    return hj.stack_cases(cases)
+
+
+def test_batch_of_1024_with_one_singular_case():
+    cfg = hj.SimulationConfig(dt=1e-3, duration=0.2, log_every=20)
+    bad = 17
+    loop = hj.paper_loop()
+    with_bad = hj.simulate_batch(loop, _perturbed_cases(1024, singular=bad), cfg)
+    clean = hj.simulate_batch(loop, _perturbed_cases(1024), cfg)
+    status = np.asarray(with_bad.status)
+    assert status[bad] == hj.STATUS_SINGULAR
+    assert float(with_bad.fail_time[bad]) == 0.0
+    others = np.arange(1024) != bad
+    assert np.all(status[others] == hj.STATUS_OK)
+    for name in ("state", "inputs", "rotor_forces", "estimates"):
+        a = np.asarray(getattr(with_bad.trajectory, name))
+        b = np.asarray(getattr(clean.trajectory, name))
+        assert np.all(np.isfinite(a)), name
+        np.testing.assert_array_equal(a[others], b[others])
+    # the failed case is frozen at its initial state
+    np.testing.assert_array_equal(with_bad.final.x[bad], _perturbed_cases(1024, singular=bad).x0[bad])
+
+
+def test_vmap_matches_one_case_at_a_time():
+    cfg = hj.SimulationConfig(dt=1e-3, duration=0.2, log_every=20)
+    loop = hj.paper_loop()
+    cases = _perturbed_cases(3, seed=5)
+    batch = hj.simulate_batch(loop, cases, cfg)
+    single = jax.jit(hj.simulate, static_argnums=2)
+    for i in range(3):
+        case_i = jax.tree_util.tree_map(lambda a: a[i], cases)
+        one = single(loop, case_i, cfg)
+        np.testing.assert_allclose(
+            batch.trajectory.state[i], one.trajectory.state, rtol=1e-12, atol=1e-12
+        )
+        np.testing.assert_allclose(
+            batch.trajectory.inputs[i], one.trajectory.inputs, rtol=1e-10, atol=1e-10
+        )
+
+
+def test_second_call_does_not_recompile():
+    cfg = hj.SimulationConfig(dt=1e-3, duration=0.2, log_every=20)
+    loop = hj.paper_loop()
+    traces = []
+
+    def counted(loop_, case_):
+        traces.append(1)
+        return hj.simulate(loop_, case_, cfg)
+
+    fn = jax.jit(jax.vmap(counted, in_axes=(None, 0)))
+    fn(loop, _perturbed_cases(4, seed=1))
+    fn(loop, _perturbed_cases(4, seed=2))
+    assert len(traces) == 1
+    out = fn(loop, _perturbed_cases(4, seed=3))
+    assert out.trajectory.state.dtype == jnp.float64
+
+
+@pytest.mark.parametrize(
+    "kwargs, field",
+    [
+        (dict(dt=-1e-3), "SimulationConfig.dt"),
+        (dict(dt=1e-3, duration=0.1005, log_every=10), "SimulationConfig.duration"),
+        (dict(log_every=0), "SimulationConfig.log_every"),
+        (dict(substeps=0), "SimulationConfig.substeps"),
+    ],
+)
+def test_bad_config_names_the_field(kwargs, field):
+    with pytest.raises(ValueError, match=field):
+        hj.SimulationConfig(**kwargs)
+
+
+def test_bad_loop_options_name_the_field():
+    with pytest.raises(ValueError, match="ClosedLoop.derivative_source"):
+        hj.ClosedLoop(derivative_source="oracle")
+    with pytest.raises(ValueError, match="ClosedLoop.tilt_limit"):
+        hj.ClosedLoop(tilt_limit=2.0)
+    with pytest.raises(ValueError, match="Case.noise_std"):
+        hj.Case(noise_std=-0.1)
