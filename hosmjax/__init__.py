@@ -10,7 +10,8 @@ import jax as _jax
 _jax.config.update("jax_enable_x64", True)
 
 from ._controller import ControllerGains, inner_loop, outer_loop, poly_from_poles
-from ._differentiator import LevantDifferentiator, differentiate
+from ._dataset import describe, read_dataset, trajectory_dataset, write_dataset
+from ._differentiator import LevantDifferentiator, differentiate, standard_gains
 from ._disturbances import (
     AbstractDisturbance,
     AerodynamicDrag,
@@ -50,6 +51,7 @@ from ._model import (
     rotor_forces,
     rotor_matrix,
 )
+from ._plots import plot_overview, save_figure
 from ._observer import HOSMObserver, ObserverState
 from ._reconstruction import reconstruct_state
 from ._references import AbstractReference, ConstantReference, SmoothReference, time_derivatives
@@ -59,6 +61,7 @@ from ._scenarios import (
     paper_case,
     paper_config,
     paper_loop,
+    run_scenarios,
     scenario_disturbance,
     stack_cases,
 )
@@ -84,7 +87,9 @@ from ._simulation import (
     simulate,
     simulate_batch,
     true_output_derivatives,
+    wind_process,
 )
+from ._turbulence import DiscreteDryden, DrydenTurbulence, dryden_sample
 
 __version__ = "0.1.0"
 

@@ -130,3 +130,42 @@ def stack_cases(cases: list[Case]) -> Case:
     static = eqx.filter(cases[0], eqx.is_array, inverse=True)
     stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *arrays)
     return eqx.combine(stacked, static)
+
+
+def run_scenarios(
+    scenarios: list[tuple[str, str]] | tuple[tuple[str, str], ...] = (
+        ("a", "literal"),
+        ("b", "literal"),
+        ("c", "literal"),
+    ),
+    *,
+    loop: ClosedLoop | None = None,
+    config: SimulationConfig | None = None,
+    noise_std=0.0,
+    seed: int = 0,
+):
+    """Simulate several paper scenarios, given as `(name, reading)` pairs, as one vmapped batch.
+
+    Returns `(result, dataset)`: the batched `SimulationResult` and its labelled
+    `xarray.Dataset` (cases named `"b-literal"` etc., configuration in the attributes).
+    """
+    from ._dataset import trajectory_dataset
+
+    loop = paper_loop() if loop is None else loop
+    config = paper_config() if config is None else config
+    for name, reading in scenarios:
+        check_choice("scenario", name, SCENARIOS)
+        check_choice("reading", reading, READINGS)
+    cases = stack_cases(
+        [paper_case(n, reading=r, noise_std=noise_std, seed=seed) for n, r in scenarios]
+    )
+    from ._simulation import simulate_batch
+
+    result = simulate_batch(loop, cases, config)
+    names = [f"{n}-{r}" for n, r in scenarios]
+    ds = trajectory_dataset(
+        result,
+        case_names=names,
+        attrs={"loop": loop, "config": config, "cases": cases, "defaults": PAPER_DEFAULTS},
+    )
+    return result, ds

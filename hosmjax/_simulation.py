@@ -39,6 +39,7 @@ from ._model import (
 )
 from ._observer import HOSMObserver, ObserverState
 from ._reconstruction import reconstruct_state
+from ._turbulence import DiscreteDryden, DrydenTurbulence
 from ._references import AbstractReference, SmoothReference
 from ._validation import check_choice, check_range
 
@@ -49,7 +50,7 @@ STATUS_TILT = 3
 STATUS_NAN = 4
 STATUS_NAMES = ("ok", "diverged", "singular", "tilt_limit", "nan")
 
-DERIVATIVE_SOURCES = ("observer", "true")
+DERIVATIVE_SOURCES = ("observer", "true", "finite_difference")
 INNER_STATES = ("reconstructed", "true")
 
 
@@ -158,9 +159,11 @@ class ClosedLoop(eqx.Module):
     - `controller`: outer-loop gains $\lambda$ (`ControllerGains`).
     - `observer`: the HOSM observer (`HOSMObserver`).
     - `reference`: the reference trajectory.
-    - `derivative_source` (static): `"observer"` (practical) or `"true"` ($L_f^k h$ at the
-      true state, idealised).
-    - `inner_state` (static): `"reconstructed"` ((24)-(27) from the estimates) or `"true"`.
+    - `derivative_source` (static): `"observer"` (practical), `"true"` ($L_f^k h$ at the
+      true state, idealised) or `"finite_difference"` (backward differences of the last four
+      measurements: the plain baseline against which the observer's chattering is judged).
+    - `inner_state` (static): `"reconstructed"` ((24)-(27) from the derivative source's
+      estimates) or `"true"`.
     - `compensate_disturbance` (static): subtract the filtered injections $\hat\xi$ in (14).
     - `zeta_min` [N] $> 0$: thrust below which $\Delta$ counts as singular (default 0.1).
     - `cos_min` in $(0, 1)$: $\cos\theta$ or $\cos\phi$ of the inner-loop state below which
@@ -204,7 +207,10 @@ class Case(eqx.Module):
       $x, y, z$, columns position..jerk; `yaw_offset` (2,) likewise for $(\psi, \psi')$.
     - `noise_std`: standard deviation of the measurement noise on $(x_0, y_0, z_0, \psi)$
       [m, m, m, rad], $\ge 0$.
-    - `key`: PRNG key (`jax.random.PRNGKey`) for the noise.
+    - `turbulence`: optional Dryden turbulence (`DrydenTurbulence`); its gust velocity
+      $(u_g, v_g, w_g)$ is taken along the inertial $(x, y, z)$ axes, held over each control
+      period and passed to the disturbance as `wind` (so it acts through `AerodynamicDrag`).
+    - `key`: PRNG key (`jax.random.PRNGKey`) for the noise and the turbulence.
     """
 
     params: QuadrotorParams = QuadrotorParams()
@@ -220,6 +226,7 @@ class Case(eqx.Module):
         default=0.0, converter=lambda v: jnp.broadcast_to(jnp.asarray(v, jnp.float64), (4,))
     )
     key: Array = eqx.field(default=None)
+    turbulence: DrydenTurbulence | None = None
 
     def __post_init__(self):
         if self.x0 is None:
@@ -309,10 +316,13 @@ class Signals(eqx.Module):
 
 
 class LoopState(eqx.Module):
-    """The scan carry: true plant state, observer state, status and failure time."""
+    """The scan carry: true plant state, observer state, the last four measurements (rows,
+    newest first; used by the finite-difference source), status and failure time."""
 
     x: Float[Array, "14"]
     observer: ObserverState
+    history: Float[Array, "4 4"]
+    wind_state: Float[Array, "5"]
     status: Int[Array, ""]
     fail_time: Float[Array, ""]
 
@@ -330,26 +340,52 @@ class SimulationResult(eqx.Module):
 # --------------------------------------------------------------------------------------
 # The loop
 # --------------------------------------------------------------------------------------
+def _stream_key(case: Case, stream: int, k):
+    """Independent random streams per case: 0 measurement noise, 1 turbulence."""
+    return jax.random.fold_in(jax.random.fold_in(case.key, stream), k)
+
+
 def _measure(case: Case, x, k):
-    noise = case.noise_std * jax.random.normal(jax.random.fold_in(case.key, k), (4,))
+    noise = case.noise_std * jax.random.normal(_stream_key(case, 0, k), (4,))
     return output(x) + noise
 
 
+def _finite_differences(history: Float[Array, "4 4"], dt: float) -> Float[Array, "4 5"]:
+    r"""Backward differences of the last four measurements $y_k, y_{k-1}, y_{k-2}, y_{k-3}$:
+    $\nabla y / dt$, $\nabla^2 y / dt^2$, $\nabla^3 y / dt^3$ (yaw: up to the first)."""
+    h0, h1, h2, h3 = history[0], history[1], history[2], history[3]
+    d1 = (h0 - h1) / dt
+    d2 = (h0 - 2 * h1 + h2) / dt**2
+    d3 = (h0 - 3 * h1 + 3 * h2 - h3) / dt**3
+    est = jnp.stack([h0, d1, d2, d3, jnp.zeros_like(h0)], axis=1)
+    return est.at[3, 2:].set(0.0)
+
+
 def control_step(
-    loop: ClosedLoop, case: Case, config: SimulationConfig, carry: LoopState, k, log: bool
+    loop: ClosedLoop,
+    case: Case,
+    config: SimulationConfig,
+    carry: LoopState,
+    k,
+    log: bool,
+    wind_process: DiscreteDryden | None = None,
 ):
     """One sampling period of the closed loop; returns the new carry and, when `log`, the
-    `Signals` at $t_k$ (else `None`)."""
+    `Signals` at $t_k$ (else `None`). `wind_process` is `case.turbulence` discretized at
+    `config.dt` (see `wind_process`)."""
     dt = config.dt
     t = jnp.asarray(k, jnp.float64) * dt
     x, obs = carry.x, carry.observer
     yd = loop.reference.derivatives(t, 4)  # (5, 4)
     y_meas = _measure(case, x, k)
+    history = jnp.concatenate([y_meas[None], carry.history[:3]], axis=0)
 
     if loop.derivative_source == "true":
         lie_true = quadrotor_lie_derivatives(x, loop.nominal)
         y_est = jnp.concatenate([lie_true.along_f[:4].T, jnp.zeros((4, 1), x.dtype)], axis=1)
         y_est = y_est.at[3, 2:].set(0.0)
+    elif loop.derivative_source == "finite_difference":
+        y_est = _finite_differences(history, dt)
     else:
         y_est = obs.output_derivatives()
     err = y_est - yd.T
@@ -360,7 +396,9 @@ def control_step(
     if loop.inner_state == "true":
         x_in, rec_ok = x, jnp.asarray(True)
     else:
-        x_in, rec_ok = reconstruct_state(obs.position, obs.yaw, x[12], x[13], loop.nominal)
+        x_in, rec_ok = reconstruct_state(
+            y_est[:3, :4], y_est[3, :2], x[12], x[13], loop.nominal
+        )
     b, delta = decoupling_terms(quadrotor_lie_derivatives(x_in, loop.nominal), RELATIVE_DEGREE)
     ok = (
         rec_ok
@@ -373,7 +411,12 @@ def control_step(
     ubar = inner_loop(b, delta, v, ok)
 
     obs_new, raw = loop.observer.step(obs, y_meas, v, dt)
-    args = PlantArgs(params=case.params, disturbance=case.disturbance, wind=jnp.zeros(3))
+    if wind_process is None:
+        wind, wind_state = jnp.zeros(3, x.dtype), carry.wind_state
+    else:
+        wind = wind_process.output(carry.wind_state)
+        wind_state = wind_process.step(carry.wind_state, _stream_key(case, 1, k))
+    args = PlantArgs(params=case.params, disturbance=case.disturbance, wind=wind)
     x_new = plant_step(config.solver, x, ubar, t, dt, args, config.substeps)
 
     e_now = output(x) - yd[0]
@@ -390,6 +433,8 @@ def control_step(
     next_carry = LoopState(
         x=jnp.where(advance, x_new, x),
         observer=jax.tree_util.tree_map(lambda a, b_: jnp.where(advance, a, b_), obs_new, obs),
+        history=jnp.where(advance, history, carry.history),
+        wind_state=jnp.where(advance, wind_state, carry.wind_state),
         status=jnp.where(running, new_status, carry.status),
         fail_time=jnp.where(running & (new_status != STATUS_OK), t, carry.fail_time),
     )
@@ -418,13 +463,28 @@ def control_step(
     return next_carry, signals
 
 
-def initial_state(loop: ClosedLoop, case: Case) -> LoopState:
-    """The carry at $t = 0$: the case's plant state and the observer started from the
-    noise-free initial measurement plus the case's estimate offsets."""
+def wind_process(case: Case, config: SimulationConfig) -> DiscreteDryden | None:
+    """The case's turbulence discretized at the control period (None without turbulence)."""
+    return None if case.turbulence is None else case.turbulence.discretize(config.dt)
+
+
+def initial_state(
+    loop: ClosedLoop, case: Case, process: DiscreteDryden | None = None
+) -> LoopState:
+    """The carry at $t = 0$: the case's plant state, the observer started from the
+    noise-free initial measurement plus the case's estimate offsets, and the turbulence
+    state drawn from its stationary distribution."""
     obs = loop.observer.init(output(case.x0), case.observer_offset, case.yaw_offset)
+    wind0 = (
+        jnp.zeros(5, jnp.float64)
+        if process is None
+        else process.init(_stream_key(case, 1, -1))
+    )
     return LoopState(
         x=case.x0,
         observer=obs,
+        history=jnp.broadcast_to(output(case.x0), (4, 4)),
+        wind_state=wind0,
         status=jnp.asarray(STATUS_OK, jnp.int32),
         fail_time=jnp.asarray(jnp.inf, jnp.float64),
     )
@@ -433,19 +493,20 @@ def initial_state(loop: ClosedLoop, case: Case) -> LoopState:
 def simulate(loop: ClosedLoop, case: Case, config: SimulationConfig) -> SimulationResult:
     """Simulate one case (pure; `jax.jit`/`jax.vmap` it, or use `simulate_batch`)."""
     every = config.log_every
+    process = wind_process(case, config)
 
     def block(carry, i):
         k0 = i * every
-        carry, signals = control_step(loop, case, config, carry, k0, log=True)
+        carry, signals = control_step(loop, case, config, carry, k0, True, process)
 
         def inner(c, k):
-            return control_step(loop, case, config, c, k, log=False)[0], None
+            return control_step(loop, case, config, c, k, False, process)[0], None
 
         if every > 1:
             carry, _ = jax.lax.scan(inner, carry, k0 + jnp.arange(1, every))
         return carry, signals
 
-    carry0 = initial_state(loop, case)
+    carry0 = initial_state(loop, case, process)
     final, traj = jax.lax.scan(block, carry0, jnp.arange(config.n_logs))
     return SimulationResult(
         trajectory=traj, final=final, status=final.status, fail_time=final.fail_time

@@ -72,7 +72,9 @@ $\Delta t$ (no transient, no $\Delta t$ dependence). For $\Delta t \ll T$ the tw
 $Q_d$ is ill-conditioned ($\det Q_d \propto \Delta t^4$), so the Van Loan exponential is
 evaluated in dimensionless time $t/\Delta t$, with unit intensity, and with $x_2$ rescaled
 by $\varepsilon/(1 + \varepsilon)$, $\varepsilon = \Delta t/T$; the Cholesky factor is then
-mapped back and multiplied by $\sigma$ (so $\sigma = 0$ is allowed).
+mapped back and multiplied by $\sigma$ (so $\sigma = 0$ is allowed). For coarse steps,
+$\varepsilon > 1$, where the Van Loan block $e^{+\varepsilon}$ would eventually overflow,
+$Q_d = P - A_d P A_d^\top$ is used instead (exact, and free of cancellation there).
 
 **Low-altitude parameters** (MIL-F-8785C, $h$ in feet, $h < 1000$ ft):
 $L_w = h$, $L_u = L_v = h / (0.177 + 0.000823 h)^{1.2}$, $\sigma_w = 0.1\, W_{20}$,
@@ -313,27 +315,45 @@ def _discretize_first_order(eps: Float[Array, "*b"]):
     return jnp.exp(-eps), jnp.sqrt(-jnp.expm1(-2.0 * eps))
 
 
+_VAN_LOAN_MAX_EPS = 1.0
+"""Above this $\\Delta t / T$ the two-state $Q_d$ comes from $P - A_d P A_d^\\top$ instead."""
+
+
 @jax.jit
 def _discretize_lateral(eps: Float[Array, "*b"]):
     r"""Unit-$\sigma$ two-state Dryden filter over $\Delta t = \varepsilon T$, well scaled.
 
-    In time units of $\Delta t$ and with $x_2 = s z_2$, $s = \varepsilon/(1+\varepsilon)$, the
-    drift is $\begin{pmatrix}-\varepsilon & 0\\ \varepsilon/s & -\varepsilon\end{pmatrix}$
-    and the diffusion $2\varepsilon\, e_1 e_1^\top$; $Q_d$ in $z$ coordinates is then well
-    conditioned for any $\varepsilon$. Returns $A_d$ and lower-triangular chol$(Q_d)$ in $x$.
+    For $\varepsilon \leq 1$ (the normal case): Van Loan in time units of $\Delta t$ and
+    with $x_2 = s z_2$, $s = \varepsilon/(1+\varepsilon)$, where the drift is
+    $\begin{pmatrix}-\varepsilon & 0\\ 1 + \varepsilon & -\varepsilon\end{pmatrix}$ and the
+    diffusion $2\varepsilon\, e_1 e_1^\top$, so that $Q_d$ in $z$ coordinates is well
+    conditioned however small $\varepsilon$ is. For $\varepsilon > 1$ the Van Loan block
+    $e^{+\varepsilon}$ would overflow (at $\varepsilon \gtrsim 700$), so the exact identity
+    $Q_d = P - A_d P A_d^\top$, free of cancellation there, is used with
+    $A_d = e^{-\varepsilon}\begin{pmatrix}1 & 0\\ \varepsilon & 1\end{pmatrix}$. Each branch
+    sees a clamped $\varepsilon$, so the unused one stays finite (and so do gradients).
+    Returns $A_d$ and lower-triangular chol$(Q_d)$ in $x$ coordinates.
     """
+    p = jnp.array([[1.0, 0.5], [0.5, 0.5]])
 
     def one(e):
-        s = e / (1.0 + e)
         z = jnp.zeros(())
-        a = jnp.stack([jnp.stack([-e, z]), jnp.stack([1.0 + e, -e])])
-        bbt = jnp.stack([jnp.stack([2.0 * e, z]), jnp.stack([z, z])])
+        ev = jnp.minimum(e, _VAN_LOAN_MAX_EPS)
+        s = ev / (1.0 + ev)
+        a = jnp.stack([jnp.stack([-ev, z]), jnp.stack([1.0 + ev, -ev])])
+        bbt = jnp.stack([jnp.stack([2.0 * ev, z]), jnp.stack([z, z])])
         ad_z, qd_z = _van_loan(a, bbt)
-        l_z = jnp.linalg.cholesky(qd_z)
         scale = jnp.stack([jnp.ones(()), s])
-        ad = ad_z * scale[:, None] / scale[None, :]
-        chol = l_z * scale[:, None]
-        return ad, chol
+        ad_vl = ad_z * scale[:, None] / scale[None, :]
+        chol_vl = jnp.linalg.cholesky(qd_z) * scale[:, None]
+
+        eb = jnp.maximum(e, _VAN_LOAN_MAX_EPS)
+        ad_big = jnp.exp(-eb) * jnp.stack([jnp.stack([jnp.ones(()), z]), jnp.stack([eb, 1.0])])
+        qd_big = p - ad_big @ p @ ad_big.T
+        chol_big = jnp.linalg.cholesky(0.5 * (qd_big + qd_big.T))
+
+        small = e <= _VAN_LOAN_MAX_EPS
+        return jnp.where(small, ad_vl, ad_big), jnp.where(small, chol_vl, chol_big)
 
     flat = jnp.reshape(eps, (-1,))
     ad, chol = jax.vmap(one)(flat)

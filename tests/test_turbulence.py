@@ -115,7 +115,7 @@ def _lateral_qd_unit(eps):
     return 2.0 * np.array([[i0, i1], [i1, i2]])
 
 
-@pytest.mark.parametrize("eps", [1e-7, 1e-4, 1e-2, 0.3, 4.0])
+@pytest.mark.parametrize("eps", [1e-7, 1e-4, 1e-2, 0.3, 1.0, 1.0 + 1e-9, 4.0, 1e3, 1e6])
 def test_noise_cholesky_against_closed_form(eps):
     """Well conditioned even for dt << T (det Q_d ~ eps^4)."""
     speed, length, sigma = 1.0, 300.0, 1.7
@@ -316,13 +316,17 @@ def test_vmap_over_intensities_matches_single_calls():
 
 
 def test_differentiable_in_parameters():
-    def f(v):
-        d = DrydenTurbulence.from_intensity("moderate", v, 20.0).discretize(1e-2)
+    def f(v, dt):
+        d = DrydenTurbulence.from_intensity("moderate", v, 20.0).discretize(dt)
         return jnp.sum(d.noise_lat) + jnp.sum(d.transition_lat) + d.noise_u
 
-    g = jax.jit(jax.grad(f))(7.0)
-    fd = (f(7.0 + 1e-5) - f(7.0 - 1e-5)) / 2e-5  # eager; reuses the cached kernels
-    np.testing.assert_allclose(float(g), float(fd), rtol=1e-6)
+    # dt = 5 s gives dt/T = (0.3, 1.75) for (v, w): both Q_d branches, in one compilation.
+    dts = jnp.array([1e-2, 5.0])
+    g = jax.jit(jax.vmap(jax.grad(f), in_axes=(None, 0)))(7.0, dts)
+    for i in range(2):
+        dt = float(dts[i])
+        fd = (f(7.0 + 1e-5, dt) - f(7.0 - 1e-5, dt)) / 2e-5  # eager; reuses cached kernels
+        np.testing.assert_allclose(float(g[i]), float(fd), rtol=1e-6)
 
 
 # ----------------------------------------------------------------------------------------

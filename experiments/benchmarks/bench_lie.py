@@ -1,0 +1,201 @@
+"""Benchmark the AD Lie terms `hosmjax.lie_terms` against a jitted sympy closed form.
+
+For each batch size N, reports the run time per case (median of several repeats), the XLA
+compile time and the size of the lowered HLO text of
+
+- `ad`: `jax.vmap(hosmjax.lie_terms)` (automatic differentiation of the model), and
+- `closed_form`: the sympy derivation of `tests/test_lie.py`, lambdified with
+  `modules="jax"` and jitted,
+
+and their ratio. Writes a table to stdout and the numbers as JSON.
+
+    python experiments/benchmarks/bench_lie.py --out experiments/benchmarks/results/lie.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import sympy as sp
+
+import hosmjax as hj
+
+PRM = dict(m=1.7, Ix=0.93, Iy=1.31, Iz=2.05, d=0.13, g=9.81)
+
+
+def symbolic_terms(*, cse: bool = True):
+    """b(x) and Delta(x) by symbolic differentiation (as in tests/test_lie.py), as a jax fn."""
+    X = sp.symbols("x0 y0 z0 psi theta phi u0 v0 w0 p q r zeta xi")
+    m, Ix, Iy, Iz, d, g = sp.symbols("m Ix Iy Iz d g", positive=True)
+    x0, y0, z0, psi, th, ph, u0, v0, w0, p, q, r, ze, xi = X
+    S, C, T = sp.sin, sp.cos, sp.tan
+    M = sp.Matrix(
+        [[0, S(ph) / C(th), C(ph) / C(th)], [0, C(ph), -S(ph)], [1, S(ph) * T(th), C(ph) * T(th)]]
+    )
+    eta = M * sp.Matrix([p, q, r])
+    acc = sp.Matrix(
+        [
+            -(C(ph) * C(psi) * S(th) + S(ph) * S(psi)) * ze / m,
+            -(C(ph) * S(th) * S(psi) - C(psi) * S(ph)) * ze / m,
+            g - C(th) * C(ph) * ze / m,
+        ]
+    )
+    J = sp.diag(Ix, Iy, Iz)
+    w = sp.Matrix([p, q, r])
+    wd = J.inv() * (-w.cross(J * w))
+    f = sp.Matrix([u0, v0, w0, *eta, *acc, *wd, xi, 0])
+    G = sp.zeros(14, 4)
+    G[13, 0], G[9, 1], G[10, 2], G[11, 3] = 1, d / Ix, d / Iy, 1 / Iz
+    xv = sp.Matrix(X)
+
+    def lie(expr, field):
+        return (sp.Matrix([expr]).jacobian(xv) * field)[0]
+
+    b, D = [], []
+    for hi, ri in zip([x0, y0, z0, psi], [4, 4, 4, 2], strict=True):
+        e = hi
+        for _ in range(ri - 1):
+            e = lie(e, f)
+        b.append(lie(e, f))
+        D.append([lie(e, G[:, j]) for j in range(4)])
+    fn = sp.lambdify([X, (m, Ix, Iy, Iz, d, g)], [b, D], modules="jax", cse=cse)
+
+    def terms(x, params):
+        prm = (params.m, params.Ix, params.Iy, params.Iz, params.d, params.g)
+        bb, dd = fn(tuple(x[i] for i in range(14)), prm)
+        bb = jnp.stack([jnp.asarray(v, x.dtype) * jnp.ones((), x.dtype) for v in bb])
+        dd = jnp.stack(
+            [jnp.stack([jnp.asarray(v, x.dtype) * jnp.ones((), x.dtype) for v in row]) for row in dd]
+        )
+        return bb, dd
+
+    return terms
+
+
+def random_states(*, n: int, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(-1.0, 1.0, size=(n, 14))
+    x[:, 4:6] *= 1.2
+    x[:, 12] = rng.uniform(5.0, 40.0, size=n)
+    return x
+
+
+def measure(*, fn, xs, params, repeats: int, min_time: float) -> dict:
+    """Compile time, HLO size and median run time per case of `jax.vmap(fn)` over `xs`."""
+    batched = jax.jit(jax.vmap(fn, in_axes=(0, None)))
+    t0 = time.perf_counter()
+    lowered = batched.lower(xs, params)
+    t_lower = time.perf_counter() - t0
+    hlo = lowered.as_text()
+    t0 = time.perf_counter()
+    compiled = lowered.compile()
+    t_compile = time.perf_counter() - t0
+    jax.block_until_ready(compiled(xs, params))
+    # Calibrate the inner loop so one repeat lasts at least `min_time`.
+    loops = 1
+    while True:
+        t0 = time.perf_counter()
+        for _ in range(loops):
+            out = compiled(xs, params)
+        jax.block_until_ready(out)
+        if time.perf_counter() - t0 >= min_time or loops >= 1 << 20:
+            break
+        loops *= 2
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(loops):
+            out = compiled(xs, params)
+        jax.block_until_ready(out)
+        times.append((time.perf_counter() - t0) / loops)
+    n = xs.shape[0]
+    return {
+        "ns_per_case": statistics.median(times) / n * 1e9,
+        "ns_per_case_min": min(times) / n * 1e9,
+        "lower_s": t_lower,
+        "compile_s": t_compile,
+        "hlo_chars": len(hlo),
+    }
+
+
+def check_agreement(*, ad, closed, xs, params) -> float:
+    b_a, d_a = jax.jit(jax.vmap(ad, in_axes=(0, None)))(xs, params)
+    b_c, d_c = jax.jit(jax.vmap(closed, in_axes=(0, None)))(xs, params)
+    rel_b = np.max(np.abs(b_a - b_c), axis=1) / np.max(np.abs(b_c), axis=1)
+    rel_d = np.max(np.abs(d_a - d_c), axis=(1, 2)) / np.max(np.abs(d_c), axis=(1, 2))
+    return float(max(rel_b.max(), rel_d.max()))
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, default=Path("experiments/benchmarks/results/lie.json"))
+    parser.add_argument("--sizes", type=int, nargs="+", default=[1, 1024, 4096])
+    parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--min-time", type=float, default=0.05, help="seconds per repeat")
+    args = parser.parse_args(argv)
+
+    params = hj.QuadrotorParams(**PRM)
+    ad = hj.lie_terms
+    closed = symbolic_terms()
+    max_rel = check_agreement(
+        ad=ad, closed=closed, xs=jnp.asarray(random_states(n=64, seed=1)), params=params
+    )
+
+    rows = []
+    for n in args.sizes:
+        xs = jnp.asarray(random_states(n=n, seed=2))
+        res_ad = measure(fn=ad, xs=xs, params=params, repeats=args.repeats, min_time=args.min_time)
+        res_cf = measure(
+            fn=closed, xs=xs, params=params, repeats=args.repeats, min_time=args.min_time
+        )
+        rows.append(
+            {
+                "N": n,
+                "ad": res_ad,
+                "closed_form": res_cf,
+                "ratio_ad_to_closed_form": res_ad["ns_per_case"] / res_cf["ns_per_case"],
+            }
+        )
+
+    header = (
+        f"{'N':>6} {'AD ns/case':>11} {'CF ns/case':>11} {'AD/CF':>7} "
+        f"{'AD compile s':>12} {'CF compile s':>12} {'AD HLO kB':>10} {'CF HLO kB':>10}"
+    )
+    print(header)
+    print("-" * len(header))
+    for r in rows:
+        a, c = r["ad"], r["closed_form"]
+        print(
+            f"{r['N']:>6} {a['ns_per_case']:>11.1f} {c['ns_per_case']:>11.1f} "
+            f"{r['ratio_ad_to_closed_form']:>7.2f} {a['compile_s']:>12.3f} "
+            f"{c['compile_s']:>12.3f} {a['hlo_chars'] / 1e3:>10.1f} {c['hlo_chars'] / 1e3:>10.1f}"
+        )
+    print(f"max relative difference AD vs closed form (64 states): {max_rel:.2e}")
+
+    result = {
+        "benchmark": "lie_terms",
+        "jax": jax.__version__,
+        "backend": jax.default_backend(),
+        "device": str(jax.devices()[0]),
+        "cpu_count": os.cpu_count(),
+        "machine": platform.machine(),
+        "repeats": args.repeats,
+        "max_relative_difference": max_rel,
+        "rows": rows,
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=2))
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
