@@ -341,7 +341,8 @@ class SimulationResult(eqx.Module):
 # The loop
 # --------------------------------------------------------------------------------------
 def _stream_key(case: Case, stream: int, k):
-    """Independent random streams per case: 0 measurement noise, 1 turbulence."""
+    """Independent random streams per case: 0 measurement noise, 1 turbulence steps (and
+    `fold_in(key, 2)` draws the initial turbulence state)."""
     return jax.random.fold_in(jax.random.fold_in(case.key, stream), k)
 
 
@@ -478,7 +479,7 @@ def initial_state(
     wind0 = (
         jnp.zeros(5, jnp.float64)
         if process is None
-        else process.init(_stream_key(case, 1, -1))
+        else process.init(jax.random.fold_in(case.key, 2))
     )
     return LoopState(
         x=case.x0,
