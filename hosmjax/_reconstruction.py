@@ -23,13 +23,13 @@ from jaxtyping import Array, Bool, Float
 from ._model import QuadrotorParams, euler_rate_matrix_inverse
 
 
-def _angles(acc_xy, psi, zeta, m):
-    """Arcsin arguments of (24); their magnitude must be below 1."""
+def _angles(acc_xy, psi, zeta, m, max_sine):
+    """Angles of (24) and their arcsin arguments (clipped to `max_sine` for the angles)."""
     sp, cp = jnp.sin(psi), jnp.cos(psi)
     s_phi = -m * (acc_xy[0] * sp - acc_xy[1] * cp) / zeta
-    phi = jnp.arcsin(jnp.clip(s_phi, -1.0, 1.0))
+    phi = jnp.arcsin(jnp.clip(s_phi, -max_sine, max_sine))
     s_theta = -m * (acc_xy[0] * cp + acc_xy[1] * sp) / (zeta * jnp.cos(phi))
-    theta = jnp.arcsin(jnp.clip(s_theta, -1.0, 1.0))
+    theta = jnp.arcsin(jnp.clip(s_theta, -max_sine, max_sine))
     return jnp.stack([theta, phi]), jnp.stack([s_theta, s_phi])
 
 
@@ -54,7 +54,7 @@ def reconstruct_state(
     zeta_safe = jnp.where(zeta == 0.0, 1.0, zeta)
 
     (angles, sines), (angle_rates, _) = jax.jvp(
-        lambda a, p, z: _angles(a, p, z, params.m),
+        lambda a, p, z: _angles(a, p, z, params.m, max_sine),
         (acc, psi, zeta_safe),
         (jerk, psi_dot, xi),
     )
@@ -62,7 +62,7 @@ def reconstruct_state(
     rates = euler_rate_matrix_inverse(theta, phi) @ jnp.stack(
         [psi_dot, angle_rates[0], angle_rates[1]]
     )
-    ok = (jnp.max(jnp.abs(sines)) < max_sine) & (zeta != 0.0)
+    ok = (jnp.max(jnp.abs(sines)) < max_sine) & (zeta != 0.0) & jnp.all(jnp.isfinite(sines))
     x_hat = jnp.concatenate(
         [
             position_estimates[:, 0],

@@ -1,0 +1,98 @@
+"""The simulations behind the figures and the claims: three vmapped batches.
+
+1. ``main``: the HOSM loop over the paper's horizon, logged every ``log_every`` steps:
+   scenarios (a), (b), (c) in the literal reading, (b), (c) in the delayed reading, and
+   (a), (b), (c) (literal) with measurement noise. Every figure is drawn from it.
+2. ``hosm_fullrate``: the HOSM loop logged at every sampling step over a short window, noise
+   free and noisy (scenario (a)): the chattering measure needs the full sampling rate.
+3. ``fd_fullrate``: the same cases with the finite-difference derivative source (the
+   baseline the chattering claim is judged against).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import hosmjax as hj
+
+NOISE_STD = (1e-4, 1e-4, 1e-4, 1e-4)
+"""Measurement-noise standard deviation on (x0, y0, z0, psi) [m, m, m, rad]: 0.1 mm and
+0.1 mrad, the order of a motion-capture system, the best a real quadrotor gets."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Settings:
+    """Horizon and sampling of the three batches (full run or ``--quick``)."""
+
+    duration: float = hj.PAPER_DEFAULTS["duration"]
+    dt: float = hj.PAPER_DEFAULTS["dt"]
+    log_every: int = hj.PAPER_DEFAULTS["log_every"]
+    fullrate_duration: float = 10.0
+    quick: bool = False
+
+
+FULL = Settings()
+QUICK = Settings(duration=4.0, log_every=20, fullrate_duration=2.0, quick=True)
+
+MAIN_CASES = (
+    # (dataset name, scenario, reading, noisy)
+    ("a-literal", "a", "literal", False),
+    ("b-literal", "b", "literal", False),
+    ("c-literal", "c", "literal", False),
+    ("b-delayed", "b", "delayed", False),
+    ("c-delayed", "c", "delayed", False),
+    ("a-literal-noisy", "a", "literal", True),
+    ("b-literal-noisy", "b", "literal", True),
+    ("c-literal-noisy", "c", "literal", True),
+)
+FULLRATE_CASES = (
+    ("a-literal", "a", "literal", False),
+    ("a-literal-noisy", "a", "literal", True),
+)
+
+
+def _batch(loop, cases, config, label, extra_attrs, log):
+    t0 = time.perf_counter()
+    stacked = hj.stack_cases(
+        [
+            hj.paper_case(s, reading=r, noise_std=NOISE_STD if noisy else 0.0, seed=1)
+            for _, s, r, noisy in cases
+        ]
+    )
+    result = hj.simulate_batch(loop=loop, cases=stacked, config=config)
+    names = [c[0] for c in cases]
+    ds = hj.trajectory_dataset(
+        result,
+        case_names=names,
+        attrs={
+            "loop": loop,
+            "config": config,
+            "cases": stacked,
+            "defaults": hj.PAPER_DEFAULTS,
+            "noise_std": list(NOISE_STD),
+            "batch": label,
+            **extra_attrs,
+        },
+    )
+    ds = ds.assign_coords(noisy=("case", [bool(c[3]) for c in cases]))
+    log(
+        f"  {label}: {len(cases)} cases, {config.duration:g} s at dt={config.dt:g} s, "
+        f"log every {config.log_every} ({time.perf_counter() - t0:.1f} s incl. compile)"
+    )
+    return ds
+
+
+def simulate_all(settings: Settings, log=print) -> dict:
+    """Run the three batches; returns ``{"main": ds, "hosm_fullrate": ds, "fd_fullrate": ds}``."""
+    main_cfg = hj.paper_config(
+        duration=settings.duration, dt=settings.dt, log_every=settings.log_every
+    )
+    full_cfg = hj.paper_config(duration=settings.fullrate_duration, dt=settings.dt, log_every=1)
+    hosm = hj.paper_loop()
+    fd = hj.paper_loop(derivative_source="finite_difference")
+    out = {}
+    out["main"] = _batch(hosm, MAIN_CASES, main_cfg, "main", {}, log)
+    out["hosm_fullrate"] = _batch(hosm, FULLRATE_CASES, full_cfg, "hosm_fullrate", {}, log)
+    out["fd_fullrate"] = _batch(fd, FULLRATE_CASES, full_cfg, "fd_fullrate", {}, log)
+    return out
