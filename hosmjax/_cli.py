@@ -18,6 +18,10 @@ def _cmd_simulate(args) -> int:
         derivative_source=args.derivatives,
         inner_state=args.inner_state,
     )
+    if args.gains:
+        from ._tuning import load_gains
+
+        loop = load_gains(args.gains).apply(loop)
     config = paper_config(duration=args.duration, dt=args.dt, log_every=args.log_every)
     t0 = time.perf_counter()
     _, ds = run_scenarios(
@@ -40,6 +44,74 @@ def _cmd_figures(args) -> int:
     return figures_main(["--out", args.out] + (["--quick"] if args.quick else []))
 
 
+def _cmd_montecarlo(args) -> int:
+    import jax
+
+    if args.distributed or args.coordinator:
+        kw = {}
+        if args.coordinator:
+            kw = dict(
+                coordinator_address=args.coordinator,
+                num_processes=args.num_processes,
+                process_id=args.process_id,
+            )
+        try:
+            jax.distributed.initialize(**kw)
+        except RuntimeError as exc:
+            raise ValueError(
+                f"{exc} Importing hosmjax starts the backend: launch with `python -c \"import "
+                "jax; jax.distributed.initialize(); from hosmjax._cli import main; "
+                "main()\" montecarlo ...` (see hosmjax._montecarlo)"
+            ) from None
+    from ._montecarlo import report, run_study
+    from ._study import load_study
+
+    study = load_study(args.study)
+    t0 = time.perf_counter()
+    ds = run_study(
+        study,
+        args.out,
+        chunk_size=args.chunk_size,
+        resume=args.resume,
+        force=args.force,
+        n_devices=args.devices,
+        progress=not args.no_progress,
+    )
+    if ds is None:  # not process 0 of a multi-host run
+        return 0
+    print(f"{study.n_cases} cases in {args.out} ({time.perf_counter() - t0:.1f} s)")
+    table, paths = report(args.out, plots=not args.no_plots)
+    print(table)
+    if paths:
+        print("figures: " + ", ".join(p for p in paths if p.endswith(".png")))
+    return 0
+
+
+def _cmd_report(args) -> int:
+    from ._montecarlo import report
+
+    table, paths = report(
+        args.dir, plots=not args.no_plots, failure_map=tuple(args.map) if args.map else None
+    )
+    print(table)
+    if paths:
+        print("figures: " + ", ".join(p for p in paths if p.endswith(".png")))
+    return 0
+
+
+def _cmd_tune(args) -> int:
+    from ._tuning import run_tuning
+
+    t0 = time.perf_counter()
+    summary = run_tuning(args.study, args.out, steps=args.steps)
+    print(
+        f"wrote {args.out} in {time.perf_counter() - t0:.0f} s "
+        f"(gradient {summary['wall_gradient_s']:.0f} s, CMA-ES {summary['wall_cma_s']:.0f} s, "
+        f"{summary['budget_sims']} batch simulations each)"
+    )
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="hosmjax", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -58,12 +130,42 @@ def build_parser() -> argparse.ArgumentParser:
     )
     s.add_argument("--inner-state", choices=("reconstructed", "true"), default="reconstructed")
     s.add_argument("--noise", type=float, default=0.0, help="measurement noise std [m, rad]")
+    s.add_argument("--gains", default=None, help="gains JSON written by `hosmjax tune`")
     s.set_defaults(func=_cmd_simulate)
+
+    t = sub.add_parser("tune", help="tune the observer and controller gains (optax, CMA-ES)")
+    t.add_argument("study", help="tuning TOML (a Monte Carlo study plus a [tuning] table)")
+    t.add_argument("--out", required=True, help="output directory")
+    t.add_argument("--steps", type=int, default=None, help="override tuning.steps")
+    t.set_defaults(func=_cmd_tune)
 
     f = sub.add_parser("figures", help="reproduce the paper's section V figures")
     f.add_argument("--out", default="paper_figures/out")
     f.add_argument("--quick", action="store_true", help="short horizon (smoke test)")
     f.set_defaults(func=_cmd_figures)
+
+    mc = sub.add_parser("montecarlo", help="run (or resume) a Monte Carlo study from a TOML file")
+    mc.add_argument("study", help="study configuration (TOML), e.g. sweeps/turbulence.toml")
+    mc.add_argument("--out", required=True, help="output directory")
+    mc.add_argument("--resume", action="store_true", help="continue an interrupted study")
+    mc.add_argument("--force", action="store_true", help="discard an existing study in --out")
+    mc.add_argument("--chunk-size", type=int, default=256, help="cases per compiled batch")
+    mc.add_argument("--devices", type=int, default=None, help="local devices (default all)")
+    mc.add_argument("--no-progress", action="store_true", help="no progress bar")
+    mc.add_argument("--no-plots", action="store_true", help="print the table only")
+    mc.add_argument(
+        "--distributed", action="store_true", help="jax.distributed.initialize() (auto-detect)"
+    )
+    mc.add_argument("--coordinator", default=None, help="HOST:PORT of process 0 (multi-host)")
+    mc.add_argument("--num-processes", type=int, default=None)
+    mc.add_argument("--process-id", type=int, default=None)
+    mc.set_defaults(func=_cmd_montecarlo)
+
+    r = sub.add_parser("report", help="summarise a Monte Carlo study directory")
+    r.add_argument("dir", help="output directory of `hosmjax montecarlo`")
+    r.add_argument("--map", nargs=2, metavar=("X", "Y"), help="inputs of the failure map")
+    r.add_argument("--no-plots", action="store_true", help="print the table only")
+    r.set_defaults(func=_cmd_report)
     return p
 
 

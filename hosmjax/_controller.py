@@ -4,8 +4,8 @@ Inner loop (12): $\bar u = \Delta(x)^{-1} (v - b(x))$.
 
 Outer loop (14), for $k = x, y, z$ and yaw:
 
-$$v_k = y_{dk}'''' - \lambda_3 e_k''' - \lambda_2 e_k'' - \lambda_1 e_k' - \lambda_0 e_k - \hat\xi_k,
-\qquad v_4 = \psi_d'' - \lambda_5 e_\psi' - \lambda_4 e_\psi - \hat\xi_4,$$
+$$v_k = y_{dk}'''' - \lambda_3 e_k''' - \lambda_2 e_k'' - \lambda_1 e_k' - \lambda_0 e_k
+ - \hat\xi_k, \qquad v_4 = \psi_d'' - \lambda_5 e_\psi' - \lambda_4 e_\psi - \hat\xi_4,$$
 
 with $(\lambda_0..\lambda_3)$ the coefficients of $\prod_i (s - p_i)$ over the four position
 poles and $(\lambda_4, \lambda_5)$ those of the yaw pair; the paper's choice is
@@ -66,7 +66,9 @@ class ControllerGains(eqx.Module):
 
     def __check_init__(self):
         if self.position.shape[-1:] != (4,):
-            raise ValueError(f"ControllerGains.position must have 4 entries; got {self.position.shape}")
+            raise ValueError(
+                f"ControllerGains.position must have 4 entries; got {self.position.shape}"
+            )
         if self.yaw.shape[-1:] != (2,):
             raise ValueError(f"ControllerGains.yaw must have 2 entries; got {self.yaw.shape}")
         _check_hurwitz("ControllerGains.position", self.position)

@@ -151,11 +151,17 @@ def _check_order(order) -> int:
     return order
 
 
-def _spow(x: Array, num: int, den: int) -> Array:
+def _spow(x: Array, num: int, den: int, smoothing: float = 0.0) -> Array:
     r"""$\lfloor x \rceil^{p} = \operatorname{sign}(x)|x|^p$ with $p = $ `num`/`den`.
 
     NaN-free value and gradient at $x = 0$ (gradient $0$ there), see the module docstring.
+    With `smoothing` $= \varepsilon > 0$ the smooth surrogate
+    $x\,(x^2 + \varepsilon^2)^{(p-1)/2}$ is used instead (equal to $\lfloor x\rceil^p$ up to
+    $O(\varepsilon^2/x^2)$ for $|x| \gg \varepsilon$, slope $\varepsilon^{p-1}$ at 0): for
+    gradient-based tuning only.
     """
+    if smoothing > 0.0:
+        return x * (x * x + smoothing**2) ** ((num / den - 1.0) / 2.0)
     if num == 0:
         return jnp.sign(x)
     ax = jnp.abs(x)
@@ -203,6 +209,9 @@ class LevantDifferentiator(eqx.Module):
         lipschitz: $L > 0$, bound of $|f^{(n+1)} - u|$; an array.
         order: $n \ge 1$ (static).
         discretization: ``"euler"`` or ``"taylor"`` (Livne & Levant 2014) (static).
+        smoothing: $\varepsilon \ge 0$ (static). $0$ (default) is the exact differentiator;
+            $\varepsilon > 0$ replaces every $\lfloor\cdot\rceil^p$ by a smooth surrogate of
+            width $\varepsilon$ (see `_spow`), for a gradient path that sees the switching.
 
     Validation only inspects concrete values: when `lipschitz`/`gains` are JAX tracers
     (under jit/vmap/grad) only their shapes are checked.
@@ -212,6 +221,7 @@ class LevantDifferentiator(eqx.Module):
     lipschitz: Float[Array, ""]
     order: int = eqx.field(static=True)
     discretization: str = eqx.field(static=True)
+    smoothing: float = eqx.field(static=True)
 
     def __init__(
         self,
@@ -219,7 +229,11 @@ class LevantDifferentiator(eqx.Module):
         lipschitz: ScalarLike = 1.0,
         gains: StateLike | None = None,
         discretization: str = "euler",
+        smoothing: float = 0.0,
     ):
+        if not (isinstance(smoothing, int | float) and np.isfinite(smoothing) and smoothing >= 0):
+            raise ValueError(f"smoothing: must be a Python float >= 0, got {smoothing!r}.")
+        self.smoothing = float(smoothing)
         order = _check_order(order)
         if discretization not in _DISCRETIZATIONS:
             raise ValueError(
@@ -260,10 +274,11 @@ class LevantDifferentiator(eqx.Module):
 
     def _injections(self, coeffs: Array, z: Array, sample: Array) -> Array:
         n = self.order
-        w = coeffs[0] * _spow(sample - z[0], n, n + 1)
+        eps = self.smoothing
+        w = coeffs[0] * _spow(sample - z[0], n, n + 1, eps)
         ws = [w]
         for i in range(1, n + 1):
-            w = coeffs[i] * _spow(w, n - i, n - i + 1)
+            w = coeffs[i] * _spow(w, n - i, n - i + 1, eps)
             ws.append(w)
         return jnp.stack(ws)
 

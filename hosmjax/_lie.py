@@ -9,6 +9,18 @@ $$L_f^k h(x),\ k = 0..R \qquad\text{and}\qquad L_{g_j} L_f^{k} h(x),\ k = 0..R-1
 with nested `jax.jvp` (no hand-derived formula), finds the vector relative degree
 $r_i = \min\{k : L_g L_f^{k-1} h_i \ne 0\}$, and returns the terms of the linearizing
 controller: $b_i = L_f^{r_i} h_i$ and $\Delta_{ij} = L_{g_j} L_f^{r_i - 1} h_i$.
+
+Cost. Every derivative is taken along the fields $f(x)$ and $g_j(x)$ at the point, so the
+$m$ input directions cost $m$ tangents of one batched `jvp` (never $n$). The quadrotor's
+terms (`lie_terms`) are computed per block of outputs at that block's own relative degree:
+the positions to order 4 and the yaw to order 2 only (yaw to order 4 costs three times as
+much as all three positions to order 4). The outputs are selected by slicing the state
+(`output(x) == x[0:4]`): XLA prunes everything a slice does not need, but not through a
+gather. For the same reason `decoupling_terms` selects with static indices, so a caller that
+builds the full table (`quadrotor_lie_derivatives`) and keeps only $b$, $\Delta$ compiles to
+about the cost of `lie_terms`. Taylor mode (`jax.experimental.jet` with the ODE recursion
+$x_{k+1} = [f(x(t))]_k / (k + 1)$) was measured and is slower here at these low orders: it
+carries all 14 states' series and multiplies by instantiated zero series of constants.
 """
 
 from __future__ import annotations
@@ -21,12 +33,19 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._model import QuadrotorParams, drift, input_matrix, output
+from ._model import OUTPUT_NAMES, STATE_NAMES, QuadrotorParams, drift, input_matrix
 
 Field = Callable[[Array], Array]
 
 RELATIVE_DEGREE: tuple[int, int, int, int] = (4, 4, 4, 2)
 """Vector relative degree of the quadrotor's outputs $(x_0, y_0, z_0, \\psi)$ (MODEL.md)."""
+
+# The outputs are the first four states, so `output(x) == x[0:4]`; the quadrotor path slices
+# the state blockwise (a slice lets XLA drop what an output does not depend on).
+if STATE_NAMES[: len(OUTPUT_NAMES)] != OUTPUT_NAMES:  # pragma: no cover - model invariant
+    raise AssertionError("the quadrotor outputs must be the leading states")
+_OUTPUT_BLOCKS: tuple[tuple[int, int], ...] = ((0, 3), (3, 4))
+"""Output index ranges `[start, stop)` of equal relative degree: positions, yaw."""
 
 
 class LieDerivatives(eqx.Module):
@@ -128,25 +147,64 @@ def relative_degree(
 def decoupling_terms(
     lie: LieDerivatives, degrees: tuple[int, ...]
 ) -> tuple[Float[Array, " p"], Float[Array, "p m"]]:
-    r"""Select $b_i = L_f^{r_i} h_i$ and $\Delta_{ij} = L_{g_j} L_f^{r_i - 1} h_i$ (eq. (10)-(11))."""
-    idx = jnp.arange(len(degrees))
-    r = jnp.asarray(degrees)
-    b = lie.along_f[r, idx]
-    delta = lie.along_g[:, r - 1, idx].T
+    r"""Select $b_i = L_f^{r_i} h_i$ and $\Delta_{ij} = L_{g_j} L_f^{r_i - 1} h_i$ (eq. (10)-(11)).
+
+    The degrees are static, so the selection is by slices (not a gather) and XLA drops the
+    entries of `lie` that are not selected when they are computed separately (as the blocks
+    of `quadrotor_lie_derivatives` are)."""
+    degrees = tuple(int(r) for r in degrees)
+    b = jnp.stack([lie.along_f[r, i] for i, r in enumerate(degrees)])
+    delta = jnp.stack([lie.along_g[:, r - 1, i] for i, r in enumerate(degrees)])
     return b, delta
+
+
+def _nominal_fields(params: QuadrotorParams) -> tuple[Field, Callable[[Array], Array]]:
+    return (lambda z: drift(z, params)), (lambda z: input_matrix(z, params))
+
+
+def _output_block(start: int, stop: int) -> Field:
+    """Outputs `start:stop` of `output`, as a slice of the state (`output(x) == x[0:4]`)."""
+    return lambda z: z[start:stop]
 
 
 def quadrotor_lie_derivatives(
     x: Float[Array, "14"], params: QuadrotorParams, order: int = 4
 ) -> LieDerivatives:
-    """`lie_derivatives` for the quadrotor's nominal model (drift, input fields, outputs)."""
-    return lie_derivatives(
-        lambda z: drift(z, params),
-        lambda z: input_matrix(z, params),
-        output,
-        x,
-        order,
+    r"""`lie_derivatives` for the quadrotor's nominal model (drift, input fields, outputs).
+
+    Computed per block of outputs (positions, yaw) and joined along the output axis: the
+    values equal `lie_derivatives(f, g, output, x, order)`, and a caller that uses only part
+    of the table (`decoupling_terms` needs the yaw only to order 2) compiles without the
+    rest."""
+    f, g = _nominal_fields(params)
+    blocks = [lie_derivatives(f, g, _output_block(a, b), x, order) for a, b in _OUTPUT_BLOCKS]
+    return LieDerivatives(
+        along_f=jnp.concatenate([blk.along_f for blk in blocks], axis=-1),
+        along_g=jnp.concatenate([blk.along_g for blk in blocks], axis=-1),
     )
+
+
+def _top(f: Field, h: Field, k: int) -> Field:
+    r"""The function $x \mapsto L_f^k h(x)$ by `k` nested `jax.jvp` (the top order only)."""
+
+    def raise_order(phi):
+        return lambda z: jax.jvp(phi, (z,), (f(z),))[1]
+
+    phi = h
+    for _ in range(k):
+        phi = raise_order(phi)
+    return phi
+
+
+def _top_terms(
+    f: Field, g: Callable[[Array], Array], h: Field, x: Float[Array, " n"], r: int
+) -> tuple[Float[Array, " p"], Float[Array, "p m"]]:
+    r"""$(L_f^r h,\ [L_{g_j} L_f^{r-1} h]_{ij})$ at `x`: one `jvp` of $L_f^{r-1} h$ batched
+    over the $1 + m$ directions $f(x), g_1(x), \dots, g_m(x)$ (the primal is shared)."""
+    phi = _top(f, h, r - 1)
+    directions = jnp.concatenate([f(x)[None], g(x).T], axis=0)
+    tangents = jax.vmap(lambda v: jax.jvp(phi, (x,), (v,))[1])(directions)  # (1 + m, p)
+    return tangents[0], tangents[1:].T
 
 
 @jax.jit
@@ -159,5 +217,18 @@ def lie_terms(
 
     $b_i = L_f^{r_i} h_i$, $\Delta_{ij} = L_{g_j} L_f^{r_i-1} h_i$, $r = (4, 4, 4, 2)$, all from
     `jax.jvp` of the nominal model. `x` ordered as `STATE_NAMES`.
+
+    Each block of outputs is differentiated only to its own degree: $L_f^3$ of the positions
+    and $L_f$ of the yaw, each once more along $f, g_1, \dots, g_4$ in one batched `jvp`. The
+    values equal `decoupling_terms(quadrotor_lie_derivatives(x, params), RELATIVE_DEGREE)`.
     """
-    return decoupling_terms(quadrotor_lie_derivatives(x, params), RELATIVE_DEGREE)
+    f, g = _nominal_fields(params)
+    parts = []
+    for start, stop in _OUTPUT_BLOCKS:
+        degree = RELATIVE_DEGREE[start]
+        if any(r != degree for r in RELATIVE_DEGREE[start:stop]):  # pragma: no cover
+            raise AssertionError("an output block must have one relative degree")
+        parts.append(_top_terms(f, g, _output_block(start, stop), x, degree))
+    b = jnp.concatenate([part[0] for part in parts])
+    delta = jnp.concatenate([part[1] for part in parts], axis=0)
+    return b, delta

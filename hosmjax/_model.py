@@ -154,7 +154,8 @@ def drift(x: Float[Array, "14"], params: QuadrotorParams) -> Float[Array, "14"]:
 
 
 def input_matrix(x: Float[Array, "14"], params: QuadrotorParams) -> Float[Array, "14 4"]:
-    r"""Input fields $g_j(x)$ as columns: $\partial (\text{rhs}) / \partial \bar u$ (exact, affine)."""
+    r"""Input fields $g_j(x)$ as columns: $\partial (\text{rhs}) / \partial \bar u$ (exact: the
+    model is affine in $\bar u$)."""
     zero_u = jnp.zeros(N_INPUT, x.dtype)
     zero_a = jnp.zeros(6, x.dtype)
     return jax.jacfwd(lambda u: quadrotor_rhs(x, u, zero_a, params))(zero_u)

@@ -64,6 +64,8 @@ class HOSMObserver(eqx.Module):
       given in the paper).
     - `discretization` (static): `"euler"` (the paper's implied explicit Euler) or
       `"taylor"` (Taylor-augmented, Levant's accuracy).
+    - `smoothing` (static) $\ge 0$: 0 is the exact observer; $\varepsilon > 0$ smooths every
+      $|\cdot|^p \operatorname{sign}$ with width $\varepsilon$ (the gradient path of tuning).
     """
 
     gamma: Float[Array, "*batch 4"] = eqx.field(default=(3.0, 2.5, 1.5, 1.5), converter=_f64)
@@ -71,8 +73,10 @@ class HOSMObserver(eqx.Module):
     lipschitz: Float[Array, "*batch 2"] = eqx.field(default=(1.0, 1.0), converter=_f64)
     filter_time_constant: Float[Array, "*batch"] = eqx.field(default=0.05, converter=_f64)
     discretization: str = eqx.field(default="euler", static=True)
+    smoothing: float = eqx.field(default=0.0, static=True)
 
     def __check_init__(self):
+        check_range("HOSMObserver.smoothing", self.smoothing, low=0.0, low_inclusive=True)
         check_range("HOSMObserver.gamma", self.gamma, low=0.0)
         check_range("HOSMObserver.alpha", self.alpha, low=0.0)
         check_range("HOSMObserver.lipschitz", self.lipschitz, low=0.0)
@@ -91,12 +95,14 @@ class HOSMObserver(eqx.Module):
             lipschitz=self.lipschitz[0],
             gains=jnp.concatenate([self.gamma[:3], self.alpha[:1]]),
             discretization=self.discretization,
+            smoothing=self.smoothing,
         )
         yaw = LevantDifferentiator(
             order=1,
             lipschitz=self.lipschitz[1],
             gains=jnp.stack([self.gamma[3], self.alpha[1]]),
             discretization=self.discretization,
+            smoothing=self.smoothing,
         )
         return pos, yaw
 

@@ -39,8 +39,8 @@ from ._model import (
 )
 from ._observer import HOSMObserver, ObserverState
 from ._reconstruction import reconstruct_state
-from ._turbulence import DiscreteDryden, DrydenTurbulence
 from ._references import AbstractReference, SmoothReference
+from ._turbulence import DiscreteDryden, DrydenTurbulence
 from ._validation import check_choice, check_range
 
 STATUS_OK = 0
@@ -75,6 +75,10 @@ class RK4(diffrax.AbstractERK):
     def order(self, terms):
         del terms
         return 4
+
+
+def _default_solver() -> RK4:
+    return RK4(scan_kind="bounded")
 
 
 # --------------------------------------------------------------------------------------
@@ -137,7 +141,7 @@ def true_output_derivatives(
         return jnp.concatenate([jnp.ones(1, tx.dtype), plant_dynamics(tx[0], tx[1:], u, args)])
 
     tx = jnp.concatenate([jnp.atleast_1d(t), x])
-    return flow_derivatives(field, lambda tx_: output(tx_[1:]), tx, 4)
+    return flow_derivatives(field, lambda tx_: tx_[1:5], tx, 4)  # (x0, y0, z0, psi): a slice
 
 
 def _top_derivative(derivs: Float[Array, "5 4"]) -> Float[Array, "4"]:
@@ -164,7 +168,9 @@ class ClosedLoop(eqx.Module):
       measurements: the plain baseline against which the observer's chattering is judged).
     - `inner_state` (static): `"reconstructed"` ((24)-(27) from the derivative source's
       estimates) or `"true"`.
-    - `compensate_disturbance` (static): subtract the filtered injections $\hat\xi$ in (14).
+    - `compensate_disturbance` (static): subtract the observer's filtered injections
+      $\hat\xi$ in (14). The observer runs whatever the derivative source, so a
+      finite-difference baseline must switch this off to be free of the observer.
     - `zeta_min` [N] $> 0$: thrust below which $\Delta$ counts as singular (default 0.1).
     - `cos_min` in $(0, 1)$: $\cos\theta$ or $\cos\phi$ of the inner-loop state below which
       $\Delta$ counts as singular (default 0.01, about 89.4 deg).
@@ -248,14 +254,16 @@ class SimulationConfig(eqx.Module):
     - `dt` [s] $> 0$: control and observer sampling period (default 1e-3).
     - `duration` [s] $> 0$: a whole number of `dt * log_every` (default 60).
     - `log_every` $\ge 1$: log one sample every `log_every` steps (default 10).
-    - `solver`: a diffrax solver for the plant over each period (default `RK4()`).
+    - `solver`: a diffrax solver for the plant over each period (default
+      `RK4(scan_kind="bounded")`: its stage loop costs half of the default kind's, and stays
+      reverse-differentiable).
     - `substeps` $\ge 1$: plant steps per control period (default 1).
     """
 
     dt: float = eqx.field(default=1e-3, static=True)
     duration: float = eqx.field(default=60.0, static=True)
     log_every: int = eqx.field(default=10, static=True)
-    solver: diffrax.AbstractSolver = eqx.field(default_factory=RK4, static=True)
+    solver: diffrax.AbstractSolver = eqx.field(default_factory=_default_solver, static=True)
     substeps: int = eqx.field(default=1, static=True)
 
     def __check_init__(self):
@@ -312,6 +320,23 @@ class Signals(eqx.Module):
     disturbance_estimate: Float[Array, "4"]
     lumped_disturbance: Float[Array, "4"]
     inner_state: Float[Array, "14"]
+    status: Int[Array, ""]
+
+
+class StepSummary(eqx.Module):
+    r"""The cheap signals of every step (no ground-truth derivatives): what on-the-fly
+    metrics and tuning objectives accumulate.
+
+    - `tracking_error` $y - y_d$ (4); `rotor_forces` $F_{1..4}$ [N]; `inputs` $\bar u$ (4);
+    - `estimation_error`: observer minus true position and velocity, (3, 2);
+    - `tilt`: $\max(|\theta|, |\phi|)$ of the true state [rad]; `status` after the step.
+    """
+
+    tracking_error: Float[Array, "4"]
+    rotor_forces: Float[Array, "4"]
+    inputs: Float[Array, "4"]
+    estimation_error: Float[Array, "3 2"]
+    tilt: Float[Array, ""]
     status: Int[Array, ""]
 
 
@@ -372,8 +397,8 @@ def control_step(
     wind_process: DiscreteDryden | None = None,
 ):
     """One sampling period of the closed loop; returns the new carry and, when `log`, the
-    `Signals` at $t_k$ (else `None`). `wind_process` is `case.turbulence` discretized at
-    `config.dt` (see `wind_process`)."""
+    full `Signals` at $t_k$, else the cheap `StepSummary`. `wind_process` is
+    `case.turbulence` discretized at `config.dt` (see `wind_process`)."""
     dt = config.dt
     t = jnp.asarray(k, jnp.float64) * dt
     x, obs = carry.x, carry.observer
@@ -382,7 +407,7 @@ def control_step(
     history = jnp.concatenate([y_meas[None], carry.history[:3]], axis=0)
 
     if loop.derivative_source == "true":
-        lie_true = quadrotor_lie_derivatives(x, loop.nominal)
+        lie_true = quadrotor_lie_derivatives(x, loop.nominal, order=3)
         y_est = jnp.concatenate([lie_true.along_f[:4].T, jnp.zeros((4, 1), x.dtype)], axis=1)
         y_est = y_est.at[3, 2:].set(0.0)
     elif loop.derivative_source == "finite_difference":
@@ -439,11 +464,20 @@ def control_step(
         status=jnp.where(running, new_status, carry.status),
         fail_time=jnp.where(running & (new_status != STATUS_OK), t, carry.fail_time),
     )
+    controls = jnp.concatenate([x[12:13], ubar[1:]])
+    forces = rotor_forces(controls, case.params)
     if not log:
-        return next_carry, None
+        est_err = jnp.stack([obs.position[:, 0] - x[0:3], obs.position[:, 1] - x[6:9]], axis=1)
+        return next_carry, StepSummary(
+            tracking_error=e_now,
+            rotor_forces=forces,
+            inputs=ubar,
+            estimation_error=est_err,
+            tilt=jnp.maximum(jnp.abs(x[4]), jnp.abs(x[5])),
+            status=next_carry.status,
+        )
 
     true_der = true_output_derivatives(t, x, ubar, args)
-    controls = jnp.concatenate([x[12:13], ubar[1:]])
     signals = Signals(
         t=t,
         state=x,
@@ -454,7 +488,7 @@ def control_step(
         virtual_input=v,
         inputs=ubar,
         controls=controls,
-        rotor_forces=rotor_forces(controls, case.params),
+        rotor_forces=forces,
         injections=raw,
         disturbance_estimate=obs.filtered,
         lumped_disturbance=_top_derivative(true_der) - v,

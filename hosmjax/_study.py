@@ -59,8 +59,8 @@ import numpy as np
 
 from ._disturbances import PAPER_SWITCH_TIMES
 from ._scenarios import PAPER_DEFAULTS, SCENARIOS
-from ._turbulence import KNOT, MAX_ALTITUDE_FT, W20_KNOTS
 from ._turbulence import FT as _FT
+from ._turbulence import KNOT, MAX_ALTITUDE_FT, W20_KNOTS
 
 DISTRIBUTIONS = {
     "normal": ("mean", "std"),
@@ -251,7 +251,7 @@ def _fixed_value(q: Quantity, value, where: str):
 
 def _numeric(value, where):
     def ok(v):
-        if isinstance(v, list):
+        if isinstance(v, (list, tuple)):
             return all(ok(u) for u in v)
         return isinstance(v, (int, float)) and not isinstance(v, bool)
 

@@ -5,8 +5,12 @@
    (a), (b), (c) (literal) with measurement noise. Every figure is drawn from it.
 2. ``hosm_fullrate``: the HOSM loop logged at every sampling step over a short window, noise
    free and noisy (scenario (a)): the chattering measure needs the full sampling rate.
-3. ``fd_fullrate``: the same cases with the finite-difference derivative source (the
-   baseline the chattering claim is judged against).
+3. ``hosm_nocomp_fullrate``: the same, without the disturbance compensation ``zf`` in (14)
+   (separates the chattering of the estimates from that of the injections).
+4. ``fd_fullrate``: the same cases with backward finite differences of the measurements as
+   the derivative source and no disturbance compensation: the plain baseline the
+   chattering claim is judged against (the library's finite-difference loop would otherwise
+   still subtract the HOSM observer's filtered injections).
 """
 
 from __future__ import annotations
@@ -23,17 +27,17 @@ NOISE_STD = (1e-4, 1e-4, 1e-4, 1e-4)
 
 @dataclasses.dataclass(frozen=True)
 class Settings:
-    """Horizon and sampling of the three batches (full run or ``--quick``)."""
+    """Horizon and sampling of the four batches (full run or ``--quick``)."""
 
     duration: float = hj.PAPER_DEFAULTS["duration"]
     dt: float = hj.PAPER_DEFAULTS["dt"]
     log_every: int = hj.PAPER_DEFAULTS["log_every"]
-    fullrate_duration: float = 10.0
+    fullrate_duration: float = 4.0
     quick: bool = False
 
 
 FULL = Settings()
-QUICK = Settings(duration=4.0, log_every=20, fullrate_duration=2.0, quick=True)
+QUICK = Settings(duration=3.0, log_every=20, fullrate_duration=1.0, quick=True)
 
 MAIN_CASES = (
     # (dataset name, scenario, reading, noisy)
@@ -46,6 +50,7 @@ MAIN_CASES = (
     ("b-literal-noisy", "b", "literal", True),
     ("c-literal-noisy", "c", "literal", True),
 )
+BATCHES = ("main", "hosm_fullrate", "hosm_nocomp_fullrate", "fd_fullrate")
 FULLRATE_CASES = (
     ("a-literal", "a", "literal", False),
     ("a-literal-noisy", "a", "literal", True),
@@ -84,15 +89,19 @@ def _batch(loop, cases, config, label, extra_attrs, log):
 
 
 def simulate_all(settings: Settings, log=print) -> dict:
-    """Run the three batches; returns ``{"main": ds, "hosm_fullrate": ds, "fd_fullrate": ds}``."""
+    """Run the four batches; returns ``{"main": ds, "hosm_fullrate": ds, "fd_fullrate": ds}``."""
     main_cfg = hj.paper_config(
         duration=settings.duration, dt=settings.dt, log_every=settings.log_every
     )
     full_cfg = hj.paper_config(duration=settings.fullrate_duration, dt=settings.dt, log_every=1)
     hosm = hj.paper_loop()
-    fd = hj.paper_loop(derivative_source="finite_difference")
+    nocomp = hj.paper_loop(compensate_disturbance=False)
+    fd = hj.paper_loop(derivative_source="finite_difference", compensate_disturbance=False)
     out = {}
     out["main"] = _batch(hosm, MAIN_CASES, main_cfg, "main", {}, log)
     out["hosm_fullrate"] = _batch(hosm, FULLRATE_CASES, full_cfg, "hosm_fullrate", {}, log)
+    out["hosm_nocomp_fullrate"] = _batch(
+        nocomp, FULLRATE_CASES, full_cfg, "hosm_nocomp_fullrate", {}, log
+    )
     out["fd_fullrate"] = _batch(fd, FULLRATE_CASES, full_cfg, "fd_fullrate", {}, log)
     return out

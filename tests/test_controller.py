@@ -39,9 +39,9 @@ def test_outer_loop_formula():
     top = jnp.array([1.0, 2.0, 3.0, 4.0])
     zf = jnp.array([0.1, -0.2, 0.3, -0.4])
     v = hj.outer_loop(g, e, top, zf)
-    l = np.array([625.0, 500.0, 150.0, 20.0])
+    lam = np.array([625.0, 500.0, 150.0, 20.0])
     for k in range(3):
-        assert np.isclose(v[k], top[k] - np.dot(l, e[k, :4]) - zf[k])
+        assert np.isclose(v[k], top[k] - np.dot(lam, e[k, :4]) - zf[k])
     assert np.isclose(v[3], top[3] - 25.0 * e[3, 0] - 10.0 * e[3, 1] - zf[3])
 
 

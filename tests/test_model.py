@@ -95,7 +95,7 @@ def test_shapes_are_checked_by_jaxtyping():
     p = hj.QuadrotorParams()
     x = hj.hover_state(p)
     assert checked(x, jnp.zeros(4), jnp.zeros(6), p).shape == (14,)
-    with pytest.raises(Exception):
+    with pytest.raises(Exception):  # noqa: B017 (jaxtyping's error type varies by version)
         checked(x[:13], jnp.zeros(4), jnp.zeros(6), p)
 
 

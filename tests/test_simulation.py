@@ -8,7 +8,9 @@ import pytest
 
 import hosmjax as hj
 
-TRUE_LOOP = hj.paper_loop(derivative_source="true", inner_state="true", compensate_disturbance=False)
+TRUE_LOOP = hj.paper_loop(
+    derivative_source="true", inner_state="true", compensate_disturbance=False
+)
 
 
 def _linear_error_solution(loop, x0, ts):
@@ -106,7 +108,8 @@ def test_batch_of_1024_with_one_singular_case():
         assert np.all(np.isfinite(a)), name
         np.testing.assert_array_equal(a[others], b[others])
     # the failed case is frozen at its initial state
-    np.testing.assert_array_equal(with_bad.final.x[bad], _perturbed_cases(1024, singular=bad).x0[bad])
+    x0_bad = _perturbed_cases(1024, singular=bad).x0[bad]
+    np.testing.assert_array_equal(with_bad.final.x[bad], x0_bad)
 
 
 def test_vmap_matches_one_case_at_a_time():
@@ -116,7 +119,7 @@ def test_vmap_matches_one_case_at_a_time():
     batch = hj.simulate_batch(loop, cases, cfg)
     single = jax.jit(hj.simulate, static_argnums=2)
     for i in range(3):
-        case_i = jax.tree_util.tree_map(lambda a: a[i], cases)
+        case_i = jax.tree_util.tree_map(lambda a, i=i: a[i], cases)
         one = single(loop, case_i, cfg)
         np.testing.assert_allclose(
             batch.trajectory.state[i], one.trajectory.state, rtol=1e-12, atol=1e-12

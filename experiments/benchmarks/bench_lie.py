@@ -1,7 +1,8 @@
 """Benchmark the AD Lie terms `hosmjax.lie_terms` against a jitted sympy closed form.
 
 For each batch size N, reports the run time per case (median of several repeats), the XLA
-compile time and the size of the lowered HLO text of
+compile time (XLA, after lowering), the size of the lowered HLO (StableHLO) text and XLA's
+flop count of
 
 - `ad`: `jax.vmap(hosmjax.lie_terms)` (automatic differentiation of the model), and
 - `closed_form`: the sympy derivation of `tests/test_lie.py`, lambdified with
@@ -72,10 +73,12 @@ def symbolic_terms(*, cse: bool = True):
     def terms(x, params):
         prm = (params.m, params.Ix, params.Iy, params.Iz, params.d, params.g)
         bb, dd = fn(tuple(x[i] for i in range(14)), prm)
-        bb = jnp.stack([jnp.asarray(v, x.dtype) * jnp.ones((), x.dtype) for v in bb])
-        dd = jnp.stack(
-            [jnp.stack([jnp.asarray(v, x.dtype) * jnp.ones((), x.dtype) for v in row]) for row in dd]
-        )
+
+        def scalar(v):  # constant entries come back as Python numbers
+            return jnp.asarray(v, x.dtype) * jnp.ones((), x.dtype)
+
+        bb = jnp.stack([scalar(v) for v in bb])
+        dd = jnp.stack([jnp.stack([scalar(v) for v in row]) for row in dd])
         return bb, dd
 
     return terms
@@ -99,6 +102,8 @@ def measure(*, fn, xs, params, repeats: int, min_time: float) -> dict:
     t0 = time.perf_counter()
     compiled = lowered.compile()
     t_compile = time.perf_counter() - t0
+    cost = compiled.cost_analysis()
+    cost = (cost[0] if isinstance(cost, list) else cost) or {}
     jax.block_until_ready(compiled(xs, params))
     # Calibrate the inner loop so one repeat lasts at least `min_time`.
     loops = 1
@@ -110,20 +115,25 @@ def measure(*, fn, xs, params, repeats: int, min_time: float) -> dict:
         if time.perf_counter() - t0 >= min_time or loops >= 1 << 20:
             break
         loops *= 2
-    times = []
+    times, cpu_times = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         for _ in range(loops):
             out = compiled(xs, params)
         jax.block_until_ready(out)
         times.append((time.perf_counter() - t0) / loops)
+        cpu_times.append((time.process_time() - c0) / loops)
     n = xs.shape[0]
     return {
         "ns_per_case": statistics.median(times) / n * 1e9,
         "ns_per_case_min": min(times) / n * 1e9,
+        # CPU time of this process: less sensitive to other load on a shared machine.
+        "cpu_ns_per_case": statistics.median(cpu_times) / n * 1e9,
         "lower_s": t_lower,
         "compile_s": t_compile,
         "hlo_chars": len(hlo),
+        "optimized_hlo_chars": len(compiled.as_text()),
+        "flops_per_case": float(cost.get("flops", float("nan"))) / n,
     }
 
 

@@ -1,0 +1,323 @@
+r"""Per-case robustness metrics accumulated on the fly inside the closed-loop scan, and the
+summaries (tables, plots) of a Monte Carlo dataset.
+
+Accumulated per case over the sampling instants $t_k = k\,dt$ while the case is still
+running (status OK before the step; a failed case's frozen state is not counted), with
+$e_k = y(t_k) - y_d(t_k)$ and $W = \{k : t_k \ge T_s\}$ the window after `settle_time`
+$T_s$:
+
+- `tracking_rms[o]` $= \sqrt{\frac{1}{|W|}\sum_{k \in W} e_{k,o}^2}$ and
+  `tracking_peak[o]` $= \max_{k\in W} |e_{k,o}|$ per output $o \in (x_0, y_0, z_0, \psi)$;
+  `tracking_rms_position` $= \sqrt{\frac{1}{|W|}\sum_{k\in W} \|e_{k,xyz}\|^2}$;
+- `settling_time` $= t_{k^*} + dt$ with $k^*$ the last instant where
+  $\max_{xyz} |e_k| >$ `settling_band` (0 if never; `inf` for a failed case);
+- `estimation_rms[o, j]` $= \mathrm{RMS}_{k \in W_d} (\hat y^{(j)}_o - y^{(j)}_o)$ for orders
+  $j = 0..3$ (yaw: $j \le 1$, NaN above) and `disturbance_rms[o]`
+  $= \mathrm{RMS}_{k\in W_d} (\hat\xi_o - \xi_{d,o})$, on the decimated instants
+  $W_d = \{k \in W: k \equiv 0 \bmod \text{every}\}$ (their ground truth, by nested `jvp`,
+  is the expensive part of a step);
+- `peak_tilt` $= \max_k \max(|\theta_k|, |\phi_k|)$ (whole horizon);
+- `rotor_force_max[i]`, `rotor_force_min[i]` $= \max_k / \min_k F_{i,k}$ and
+  `rotor_force_tv[i]` $= \sum_{k \ge 1} |F_{i,k} - F_{i,k-1}|$ over every step;
+- `status` and `fail_time` (inf if none) of the loop.
+
+RMS values over an empty window (a case failed before $T_s$) are NaN.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float
+
+from ._model import OUTPUT_NAMES
+
+SCALAR_METRICS = (
+    "tracking_rms_position",
+    "tracking_peak_position",
+    "settling_time",
+    "peak_tilt",
+    "rotor_force_tv_total",
+    "rotor_force_max_all",
+    "estimation_rms_position",
+    "disturbance_rms_position",
+)
+"""Scalar summaries derived per case (see `scalar_metrics`)."""
+
+
+class MetricsAccumulator(eqx.Module):
+    """Running sums, peaks and counters of one case (the metrics part of the scan carry)."""
+
+    n_window: Float[Array, ""]
+    sum_e2: Float[Array, "4"]
+    peak_e: Float[Array, "4"]
+    last_exceed: Float[Array, ""]
+    n_full: Float[Array, ""]
+    sum_est2: Float[Array, "4 4"]
+    sum_dist2: Float[Array, "4"]
+    peak_tilt: Float[Array, ""]
+    force_prev: Float[Array, "4"]
+    has_prev: Bool[Array, ""]
+    force_max: Float[Array, "4"]
+    force_min: Float[Array, "4"]
+    force_tv: Float[Array, "4"]
+
+    @classmethod
+    def zeros(cls) -> MetricsAccumulator:
+        z4 = jnp.zeros(4, jnp.float64)
+        z = jnp.zeros((), jnp.float64)
+        return cls(
+            n_window=z, sum_e2=z4, peak_e=z4, last_exceed=jnp.asarray(-jnp.inf),
+            n_full=z, sum_est2=jnp.zeros((4, 4), jnp.float64), sum_dist2=z4, peak_tilt=z,
+            force_prev=z4, has_prev=jnp.asarray(False), force_max=jnp.full(4, -jnp.inf),
+            force_min=jnp.full(4, jnp.inf), force_tv=z4,
+        )  # fmt: skip
+
+    def update(
+        self,
+        signals,
+        t: Float[Array, ""],
+        alive: Bool[Array, ""],
+        settle_time: float,
+        band: float,
+        full: bool,
+    ) -> MetricsAccumulator:
+        """Fold in one step at time `t`: `signals` is the step's `Signals` (`full`: with the
+        ground-truth errors) or its cheap `StepSummary`."""
+        e = signals.tracking_error
+        win = alive & (t >= settle_time)
+        w = jnp.where(win, 1.0, 0.0)
+        exceed = alive & (jnp.max(jnp.abs(e[:3])) > band)
+        if hasattr(signals, "tilt"):
+            tilt = signals.tilt
+        else:
+            tilt = jnp.maximum(jnp.abs(signals.state[4]), jnp.abs(signals.state[5]))
+        f = signals.rotor_forces
+        tv_on = alive & self.has_prev
+        new = dict(
+            n_window=self.n_window + w,
+            sum_e2=self.sum_e2 + w * e**2,
+            peak_e=jnp.where(win, jnp.maximum(self.peak_e, jnp.abs(e)), self.peak_e),
+            last_exceed=jnp.where(exceed, t, self.last_exceed),
+            peak_tilt=jnp.where(alive, jnp.maximum(self.peak_tilt, tilt), self.peak_tilt),
+            force_prev=jnp.where(alive, f, self.force_prev),
+            has_prev=self.has_prev | alive,
+            force_max=jnp.where(alive, jnp.maximum(self.force_max, f), self.force_max),
+            force_min=jnp.where(alive, jnp.minimum(self.force_min, f), self.force_min),
+            force_tv=self.force_tv + jnp.where(tv_on, jnp.abs(f - self.force_prev), 0.0),
+        )
+        if full:
+            est = signals.estimates[:, :4]  # (output, order)
+            true = signals.true_derivatives[:4].T  # (output, order)
+            d_est = (est - true) ** 2
+            d_est = d_est.at[3, 2:].set(0.0)
+            d_dist = (signals.disturbance_estimate - signals.lumped_disturbance) ** 2
+            new.update(
+                n_full=self.n_full + w,
+                sum_est2=self.sum_est2 + w * d_est,
+                sum_dist2=self.sum_dist2 + w * d_dist,
+            )
+        return dataclasses.replace(self, **new)
+
+    def finalize(self, status, fail_time, dt: float) -> dict[str, Array]:
+        """The per-case metrics (see the module docstring)."""
+        nw = jnp.where(self.n_window > 0, self.n_window, jnp.nan)
+        nf = jnp.where(self.n_full > 0, self.n_full, jnp.nan)
+        est = jnp.sqrt(self.sum_est2 / nf)
+        est = est.at[3, 2:].set(jnp.nan)
+        settle = jnp.where(jnp.isfinite(self.last_exceed), self.last_exceed + dt, 0.0)
+        failed = status != 0
+        return {
+            "status": status,
+            "fail_time": fail_time,
+            "tracking_rms": jnp.sqrt(self.sum_e2 / nw),
+            "tracking_peak": jnp.where(self.n_window > 0, self.peak_e, jnp.nan),
+            "tracking_rms_position": jnp.sqrt(jnp.sum(self.sum_e2[:3]) / nw),
+            "settling_time": jnp.where(failed, jnp.inf, settle),
+            "estimation_rms": est,
+            "disturbance_rms": jnp.sqrt(self.sum_dist2 / nf),
+            "peak_tilt": self.peak_tilt,
+            "rotor_force_max": self.force_max,
+            "rotor_force_min": self.force_min,
+            "rotor_force_tv": self.force_tv,
+        }
+
+
+METRIC_DIMS = {
+    "status": (),
+    "fail_time": (),
+    "tracking_rms": ("output",),
+    "tracking_peak": ("output",),
+    "tracking_rms_position": (),
+    "settling_time": (),
+    "estimation_rms": ("output", "order"),
+    "disturbance_rms": ("output",),
+    "peak_tilt": (),
+    "rotor_force_max": ("rotor",),
+    "rotor_force_min": ("rotor",),
+    "rotor_force_tv": ("rotor",),
+}
+METRIC_UNITS = {
+    "status": "1", "fail_time": "s", "tracking_rms": "m, rad", "tracking_peak": "m, rad",
+    "tracking_rms_position": "m", "settling_time": "s", "estimation_rms": "m/s^k, rad/s^k",
+    "disturbance_rms": "m/s^4, rad/s^2", "peak_tilt": "rad", "rotor_force_max": "N",
+    "rotor_force_min": "N", "rotor_force_tv": "N",
+}  # fmt: skip
+
+
+# --------------------------------------------------------------------------------------
+# Summaries
+# --------------------------------------------------------------------------------------
+def wilson_interval(failures: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    r"""Wilson score interval of a binomial proportion $\hat p = k/n$:
+
+    $$\frac{\hat p + z^2/2n \pm z\sqrt{\hat p(1-\hat p)/n + z^2/4n^2}}{1 + z^2/n}.$$"""
+    if n == 0:
+        return (0.0, 1.0)
+    p = failures / n
+    den = 1.0 + z**2 / n
+    center = (p + z**2 / (2 * n)) / den
+    half = z * np.sqrt(p * (1 - p) / n + z**2 / (4 * n**2)) / den
+    return (max(0.0, center - half), min(1.0, center + half))
+
+
+def scalar_metrics(ds) -> dict[str, np.ndarray]:
+    """Scalar per-case summaries of a Monte Carlo dataset (`SCALAR_METRICS`)."""
+    pos = [o for o in OUTPUT_NAMES if o != "psi"]
+    return {
+        "tracking_rms_position": ds.tracking_rms_position.values,
+        "tracking_peak_position": ds.tracking_peak.sel(output=pos).max("output").values,
+        "settling_time": ds.settling_time.values,
+        "peak_tilt": ds.peak_tilt.values,
+        "rotor_force_tv_total": ds.rotor_force_tv.sum("rotor").values,
+        "rotor_force_max_all": ds.rotor_force_max.max("rotor").values,
+        "estimation_rms_position": np.sqrt(
+            (ds.estimation_rms.sel(output=pos, order=0) ** 2).mean("output").values
+        ),
+        "disturbance_rms_position": np.sqrt(
+            (ds.disturbance_rms.sel(output=pos) ** 2).mean("output").values
+        ),
+    }
+
+
+PERCENTILES = (5, 25, 50, 75, 95, 99)
+
+
+def summary_table(ds, percentiles=PERCENTILES) -> str:
+    """A text table: failure rate with its 95% Wilson interval, counts per status, and the
+    percentiles of the scalar metrics over the cases that did not fail."""
+    from ._simulation import STATUS_NAMES
+
+    status = ds.status.values
+    n = status.size
+    nf = int(np.sum(status != 0))
+    lo, hi = wilson_interval(nf, n)
+    lines = [
+        f"study {ds.attrs.get('study_name', '?')}: {n} cases, hosmjax "
+        f"{ds.attrs.get('hosmjax_version', '?')}",
+        f"failure rate {nf}/{n} = {nf / max(n, 1):.4f}  (95% Wilson CI [{lo:.4f}, {hi:.4f}])",
+        "status counts: "
+        + ", ".join(f"{name} {int(np.sum(status == c))}" for c, name in enumerate(STATUS_NAMES)),
+    ]
+    ok = status == 0
+    head = f"{'metric (ok cases)':<26}" + "".join(f"{'p' + str(p):>11}" for p in percentiles)
+    lines += ["", head + f"{'max':>11}", "-" * len(head + " " * 11)]
+    for name, values in scalar_metrics(ds).items():
+        v = values[ok]
+        v = v[np.isfinite(v)]
+        if v.size == 0:
+            cells = "".join(f"{'-':>11}" for _ in (*percentiles, 0))
+        else:
+            cells = "".join(f"{x:>11.4g}" for x in np.percentile(v, percentiles)) + (
+                f"{v.max():>11.4g}"
+            )
+        lines.append(f"{name:<26}" + cells)
+    if "grid_point" in ds and np.unique(ds.grid_point.values).size > 1:
+        lines += ["", "failure rate per grid point:"]
+        grid_vars = [str(v) for v in ds.attrs.get("grid_quantities", "").split(",") if v]
+        for p in np.unique(ds.grid_point.values):
+            sel = ds.grid_point.values == p
+            k, m = int(np.sum(status[sel] != 0)), int(np.sum(sel))
+            a, b = wilson_interval(k, m)
+            label = ", ".join(
+                f"{g}={_fmt(ds[g].values[sel][0])}" for g in grid_vars if g in ds
+            )
+            lines.append(f"  point {int(p)} ({label}): {k}/{m}  CI [{a:.3f}, {b:.3f}]")
+    return "\n".join(lines)
+
+
+def _fmt(v):
+    v = np.asarray(v)
+    if v.dtype.kind in "fc":
+        return np.array2string(v, precision=4) if v.ndim else f"{float(v):g}"
+    return str(v)
+
+
+# --------------------------------------------------------------------------------------
+# Plots
+# --------------------------------------------------------------------------------------
+def plot_distributions(ds):
+    """Histograms (top) and empirical CDFs (bottom) of the scalar metrics, ok cases."""
+    from ._plots import plt
+
+    metrics = scalar_metrics(ds)
+    ok = ds.status.values == 0
+    n = len(metrics)
+    fig, axes = plt.subplots(2, n, figsize=(2.6 * n, 5), constrained_layout=True)
+    for j, (name, values) in enumerate(metrics.items()):
+        v = values[ok]
+        v = np.sort(v[np.isfinite(v)])
+        ax_h, ax_c = axes[0, j], axes[1, j]
+        if v.size:
+            ax_h.hist(v, bins=min(50, max(5, v.size // 5)))
+            ax_c.plot(v, np.arange(1, v.size + 1) / v.size, lw=1)
+        ax_h.set_title(name, fontsize=8)
+        ax_c.set_xlabel(ds.attrs.get(f"units_{name}", ""), fontsize=8)
+        ax_c.set_ylim(0, 1)
+    axes[0, 0].set_ylabel("cases")
+    axes[1, 0].set_ylabel("CDF")
+    return fig
+
+
+def plot_error_bands(traces, percentiles=(5, 25, 50, 75, 95)):
+    """Percentile bands over the logged cases of $|e_{xyz}|$ against time."""
+    from ._plots import plt
+
+    e = np.linalg.norm(traces.tracking_error.sel(output=["x0", "y0", "z0"]).values, axis=-1)
+    t = traces.trace_time.values
+    q = np.nanpercentile(e, percentiles, axis=0)
+    fig, ax = plt.subplots(figsize=(7, 3.5), constrained_layout=True)
+    half = len(percentiles) // 2
+    for i in range(half):
+        ax.fill_between(t, q[i], q[-1 - i], alpha=0.25, color="C0", lw=0,
+                        label=f"p{percentiles[i]}-p{percentiles[-1 - i]}")  # fmt: skip
+    ax.plot(t, q[half], color="C0", lw=1.2, label=f"p{percentiles[half]}")
+    ax.set_yscale("log")
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel(r"$\|e_{xyz}\|$ [m]")
+    ax.set_title(f"tracking error over {e.shape[0]} logged cases")
+    ax.legend(fontsize=8)
+    return fig
+
+
+def plot_failure_map(ds, x: str, y: str, xi: int = 0, yi: int = 0):
+    """Cases over two inputs (component `xi`/`yi` of vector inputs), failed ones in red."""
+    from ._plots import plt
+
+    def comp(name, i):
+        v = ds[name].values
+        return v.reshape(v.shape[0], -1)[:, i] if v.ndim > 1 else v
+
+    vx, vy = comp(x, xi), comp(y, yi)
+    failed = ds.status.values != 0
+    fig, ax = plt.subplots(figsize=(5, 4.5), constrained_layout=True)
+    ax.scatter(vx[~failed], vy[~failed], s=10, c="C2", label="ok")
+    ax.scatter(vx[failed], vy[failed], s=14, c="C3", marker="x", label="failed")
+    ax.set_xlabel(x + (f"[{xi}]" if ds[x].ndim > 1 else ""))
+    ax.set_ylabel(y + (f"[{yi}]" if ds[y].ndim > 1 else ""))
+    ax.set_title(f"failures: {int(failed.sum())}/{failed.size}")
+    ax.legend(fontsize=8)
+    return fig

@@ -1,0 +1,99 @@
+"""Reproduce every figure of the paper's section V in batch, and check its claims in numbers.
+
+``python -m paper_figures --out DIR [--quick] [--redraw]`` writes to DIR:
+
+- ``figNN.png``, ``figNN.pdf`` (NN = 03..13) and ``figNN.nc``, the dataset each figure is
+  drawn from (``--redraw`` redraws every figure from these without simulating);
+- ``data/<batch>.nc``: the simulated batches (see `paper_figures._simulate`);
+- ``claims.md``: the paper's claims, each with the number that tests it and a verdict,
+  computed from ``data/`` by `paper_figures._claims.compute_claims` (also printed).
+
+Without ``--quick`` it also refreshes ``paper_figures/figures/figNN.png`` (README copies).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+__all__ = ["main"]
+
+FIGURES = ("fig03", "fig04", "fig05", "fig06", "fig07", "fig08", "fig09", "fig10", "fig11",
+           "fig12", "fig13")  # fmt: skip
+README_DIR = Path(__file__).resolve().parent / "figures"
+README_DPI = 120
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m paper_figures", description=__doc__.split("\n")[0])
+    p.add_argument("--out", default="paper_figures/out", help="output folder")
+    p.add_argument("--quick", action="store_true", help="short horizon, coarse log (CI)")
+    p.add_argument("--redraw", action="store_true",
+                   help="redraw the figures and the claims from the datasets in --out")  # fmt: skip
+    p.add_argument("--no-readme-copies", action="store_true",
+                   help="do not refresh paper_figures/figures/")  # fmt: skip
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    t_start = time.perf_counter()
+
+    def log(msg):
+        print(f"[{time.perf_counter() - t_start:6.1f} s] {msg}", flush=True)
+
+    import hosmjax as hj
+
+    from ._claims import claims_markdown, compute_claims
+    from ._draw import DRAW, figure_dataset
+    from ._simulate import BATCHES, FULL, QUICK, simulate_all
+
+    out = Path(args.out)
+    data = out / "data"
+    if args.redraw:
+        log(f"reading the saved datasets from {out}")
+        batches = {b: hj.read_dataset(data / f"{b}.nc") for b in BATCHES}
+        fig_data = {n: hj.read_dataset(out / f"{n}.nc") for n in FIGURES}
+        quick = bool(batches["main"].attrs.get("quick", 0))
+    else:
+        settings = QUICK if args.quick else FULL
+        quick = settings.quick
+        log(f"simulating {len(BATCHES)} batches ({'quick' if quick else 'full'} settings)")
+        batches = simulate_all(settings, log=log)
+        for b, ds in batches.items():
+            ds.attrs["quick"] = int(quick)
+            hj.write_dataset(ds, data / f"{b}.nc")
+        log(f"wrote {', '.join(f'data/{b}.nc' for b in BATCHES)}")
+        fig_data = {}
+        for n in FIGURES:
+            fig_data[n] = figure_dataset(batches["main"], n)
+            hj.write_dataset(fig_data[n], out / f"{n}.nc")
+        log(f"wrote the {len(FIGURES)} figure datasets figNN.nc")
+
+    copies = not (quick or args.no_readme_copies)
+    if copies:
+        README_DIR.mkdir(parents=True, exist_ok=True)
+    for n in FIGURES:
+        fig = DRAW[n](fig_data[n])
+        fig.savefig(out / f"{n}.png", dpi=150)
+        fig.savefig(out / f"{n}.pdf")
+        if copies:
+            fig.savefig(README_DIR / f"{n}.png", dpi=README_DPI)
+        import matplotlib.pyplot as plt
+
+        plt.close(fig)
+    log(f"drew {len(FIGURES)} figures (PNG, PDF){' and the README copies' if copies else ''}")
+
+    rows = compute_claims(batches)
+    text = claims_markdown(rows)
+    (out / "claims.md").write_text(text)
+    log("claims report:")
+    print(text.split("<!-- claims-json")[0], flush=True)
+    if copies:
+        from ._readme import write_figures_md
+
+        write_figures_md(rows, README_DIR.parent / "FIGURES.md")
+        log("wrote paper_figures/FIGURES.md")
+    log(f"done: total {time.perf_counter() - t_start:.1f} s")
+    return 0

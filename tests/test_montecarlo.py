@@ -1,0 +1,270 @@
+"""Monte Carlo engine: on-the-fly metrics against a full logged trajectory, failure isolation,
+reproducibility across chunk sizes / device counts / a SIGKILL + resume / two processes."""
+
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import xarray as xr
+
+import hosmjax as hj
+from hosmjax._cli import main
+from hosmjax._montecarlo import build_case, read_results, report, run_cases, run_study
+from hosmjax._study import parse_study
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# 6 cases: 3 nominal ones and 3 with 300x the initial estimate errors (these fail).
+STUDY = """
+[study]
+name = "tiny"
+cases = 3
+seed = 11
+scenario = "b"
+log_cases = 2
+
+[simulation]
+dt = 0.01
+duration = 2.0
+
+[metrics]
+settle_time = 0.5
+every = 5
+
+[plant]
+m = {dist = "normal", mean = 2.0, std = 0.1}
+Iz = {dist = "uniform", low = 1.1, high = 1.4}
+
+[disturbance.sinusoid]
+phase = {dist = "uniform", low = 0.0, high = 3.0}
+
+[noise]
+std = 1e-4
+
+[initial]
+estimate_scale = {grid = [1.0, 300.0]}
+"""
+CHUNK = 2
+
+
+@pytest.fixture(scope="module")
+def study():
+    return parse_study(STUDY)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory, study):
+    out = tmp_path_factory.mktemp("mc") / "ref"
+    ds = run_study(study, out, chunk_size=CHUNK)
+    return out, ds
+
+
+def _env(tmp, devices=1):
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+    env["JAX_COMPILATION_CACHE_DIR"] = str(tmp / "jax_cache")
+    env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
+    env["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "0"
+    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    return env
+
+
+def test_study_runs_and_fails_where_expected(reference, study):
+    out, ds = reference
+    assert ds.case.values.tolist() == list(range(6))
+    assert (out / "results.nc").exists() and (out / "traces.nc").exists()
+    scale = ds["initial.estimate_scale"].values
+    assert np.all(ds.status.values[scale == 1.0] == hj.STATUS_OK)
+    assert np.all(ds.status.values[scale == 300.0] != hj.STATUS_OK)
+    assert np.all(np.isfinite(ds.fail_time.values[scale == 300.0]))
+    assert ds.attrs["study_toml"] == STUDY
+    assert ds.attrs["hosmjax_version"] == hj.__version__
+    sampled = hj.sample_inputs(study, range(6))["plant.m"]
+    np.testing.assert_array_equal(ds["plant.m"].values, sampled)
+
+
+def test_refuses_to_overwrite_and_resume_of_finished_is_a_no_op(reference, study):
+    out, ds = reference
+    with pytest.raises(ValueError, match="finished study"):
+        run_study(study, out, chunk_size=CHUNK)
+    other = parse_study(STUDY.replace("seed = 11", "seed = 12"))
+    with pytest.raises(ValueError, match="different study"):
+        run_study(other, out, chunk_size=CHUNK, resume=True)
+    again = run_study(study, out, chunk_size=CHUNK, resume=True)
+    xr.testing.assert_identical(again, ds)
+
+
+def test_failing_case_does_not_change_other_cases(reference, study):
+    _, ds = reference
+    # case 0 next to a failing case (3), and alone (padded with itself)
+    _, with_failure, _ = run_cases(study, [0, 3], CHUNK)
+    _, alone, _ = run_cases(study, [0], CHUNK)
+    assert with_failure["status"][1] != hj.STATUS_OK
+    for name in ("tracking_rms", "estimation_rms", "rotor_force_tv", "settling_time"):
+        ref = ds[name].sel(case=0).values
+        np.testing.assert_array_equal(with_failure[name][0], ref)
+        np.testing.assert_array_equal(alone[name][0], ref)
+
+
+def test_metrics_match_a_full_logged_trajectory(reference, study):
+    """Independent computation: `simulate` with log_every=1, metrics by numpy."""
+    _, ds = reference
+    statics = study.groups()[0]
+    idx = [0, 4]  # an ok case and a failing one
+    inputs = hj.sample_inputs(study, idx)
+    pairs = [
+        build_case(study.terms, statics, {k: jnp.asarray(v[i]) for k, v in inputs.items()})
+        for i in range(len(idx))
+    ]
+    loops = hj.stack_cases([p[0] for p in pairs])
+    cases = hj.stack_cases([p[1] for p in pairs])
+    cfg = hj.SimulationConfig(dt=0.01, duration=2.0, log_every=1)
+    res = hj.simulate_batch(loops, cases, cfg, batch_loop=True)
+    tr = eqx.filter(res.trajectory, eqx.is_array)
+    for j, i in enumerate(idx):
+        t = np.asarray(tr.t[j])
+        status_after = np.asarray(tr.status[j])
+        alive = np.concatenate([[True], status_after[:-1] == 0])
+        e = np.asarray(tr.tracking_error[j])
+        win = alive & (t >= 0.5)
+        m = ds.sel(case=i)
+        assert int(m.status) == int(res.status[j])
+        np.testing.assert_allclose(float(m.fail_time), float(res.fail_time[j]))
+        if win.any():
+            rms = np.sqrt(np.mean(e[win] ** 2, axis=0))
+            np.testing.assert_allclose(m.tracking_rms.values, rms, rtol=1e-10)
+            peak = np.abs(e[win]).max(0)
+            np.testing.assert_allclose(m.tracking_peak.values, peak, rtol=1e-10)
+        else:
+            assert np.all(np.isnan(m.tracking_rms.values))
+        x = np.asarray(tr.state[j])
+        tilt = np.maximum(np.abs(x[:, 4]), np.abs(x[:, 5]))[alive].max()
+        np.testing.assert_allclose(float(m.peak_tilt), tilt, rtol=1e-10)
+        f = np.asarray(tr.rotor_forces[j])[alive]
+        np.testing.assert_allclose(
+            m.rotor_force_tv.values, np.abs(np.diff(f, axis=0)).sum(0), rtol=1e-9
+        )
+        np.testing.assert_allclose(m.rotor_force_max.values, f.max(0), rtol=1e-10)
+        dec = win & (np.arange(t.size) % 5 == 0)
+        if not dec.any():
+            assert np.all(np.isnan(m.disturbance_rms.values))
+            continue
+        est = np.asarray(tr.estimates[j])[dec][:, :, :4]  # (k, output, order)
+        true = np.swapaxes(np.asarray(tr.true_derivatives[j])[dec][:, :4], 1, 2)
+        est_rms = np.sqrt(np.mean((est - true) ** 2, axis=0))
+        est_rms[3, 2:] = np.nan
+        np.testing.assert_allclose(m.estimation_rms.values, est_rms, rtol=1e-9)
+        d = np.asarray(tr.disturbance_estimate[j] - tr.lumped_disturbance[j])[dec]
+        np.testing.assert_allclose(m.disturbance_rms.values, np.sqrt(np.mean(d**2, 0)), rtol=1e-9)
+        if int(m.status) == 0:
+            over = np.where(alive & (np.abs(e[:, :3]).max(1) > 0.05))[0]
+            expect = t[over[-1]] + 0.01 if over.size else 0.0
+            np.testing.assert_allclose(float(m.settling_time), expect, rtol=1e-12)
+
+
+KILLER = """
+import os, signal, sys
+import hosmjax._montecarlo as mc
+from hosmjax._cli import main
+_write = mc.write_dataset
+calls = []
+def write(ds, path):
+    if "cases_" in str(path):
+        calls.append(path)
+        if len(calls) == 2:  # killed while writing the second chunk
+            ds.to_netcdf(str(path) + ".partial", engine="h5netcdf")
+            os.kill(os.getpid(), signal.SIGKILL)
+    return _write(ds, path)
+mc.write_dataset = write
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def test_two_devices_other_chunk_size_killed_and_resumed(reference, tmp_path):
+    _, ref = reference
+    (tmp_path / "study.toml").write_text(STUDY)
+    out = tmp_path / "run"
+    args = ["montecarlo", str(tmp_path / "study.toml"), "--out", str(out), "--chunk-size", "4",
+            "--no-progress", "--no-plots"]  # fmt: skip
+    env = _env(tmp_path, devices=2)
+    p = subprocess.run([sys.executable, "-c", KILLER, *args], env=env, capture_output=True)
+    assert p.returncode == -9, p.stderr.decode()[-2000:]
+    assert not (out / "results.nc").exists()
+    assert sorted(f.name for f in (out / "chunks").glob("cases_*.nc")) == [
+        "cases_00000000_00000004.nc"
+    ]
+    # without --resume it refuses to touch the partial study
+    p = subprocess.run([sys.executable, "-m", "hosmjax", *args], env=env, capture_output=True)
+    assert p.returncode == 2 and b"--resume" in p.stderr
+    p = subprocess.run(
+        [sys.executable, "-m", "hosmjax", *args, "--resume"], env=env, capture_output=True
+    )
+    assert p.returncode == 0, p.stderr.decode()[-2000:]
+    _assert_same_study(read_results(out), ref)
+
+
+def _assert_same_study(ds, ref):
+    """Inputs, status codes and failure times bit for bit; the metrics to 1e-12: a program
+    sharded over two devices is compiled differently and may differ in the last bits."""
+    assert ds.attrs == ref.attrs
+    for name in ref.data_vars:
+        if ref[name].attrs.get("role") == "metric" and ref[name].dtype.kind == "f":
+            if name != "fail_time":
+                xr.testing.assert_allclose(ds[name], ref[name], rtol=1e-12, atol=0)
+                continue
+        xr.testing.assert_identical(ds[name], ref[name])
+
+
+def test_report_table_and_plots(reference, capsys):
+    out, _ = reference
+    assert main(["report", str(out), "--no-plots"]) == 0
+    text = capsys.readouterr().out
+    assert "failure rate 3/6" in text and "Wilson" in text
+    table, paths = report(out, failure_map=("initial.estimate_scale", "plant.m"))
+    assert any(p.endswith("failure_map.png") for p in paths)
+    assert any(p.endswith("error_bands.png") for p in paths)
+    assert all(Path(p).exists() for p in paths)
+
+
+# jax.distributed must be initialised before `import hosmjax` creates its first arrays.
+LAUNCHER = """
+import sys, jax
+jax.distributed.initialize("127.0.0.1:{port}", num_processes=2, process_id={i})
+from hosmjax._cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.slow
+def test_two_processes_jax_distributed(reference, tmp_path):
+    _, ref = reference
+    (tmp_path / "study.toml").write_text(STUDY)
+    out = tmp_path / "dist"
+    port = _free_port()
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", LAUNCHER.format(port=port, i=i), "montecarlo",
+             str(tmp_path / "study.toml"), "--out", str(out), "--chunk-size", str(CHUNK),
+             "--no-progress", "--no-plots"],  # fmt: skip
+            env=_env(tmp_path),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+        )
+        for i in range(2)
+    ]
+    for p in procs:
+        _, err = p.communicate(timeout=600)
+        assert p.returncode == 0, err.decode()[-2000:]
+    xr.testing.assert_identical(read_results(out), ref)

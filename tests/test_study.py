@@ -1,0 +1,146 @@
+"""Study configuration: validation before any simulation, grids, reproducible sampling."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hosmjax._montecarlo import plan_chunks, sample_inputs
+from hosmjax._study import Dist, Fixed, Grid, load_study, parse_study
+
+SWEEPS = sorted((Path(__file__).resolve().parents[1] / "sweeps").glob("*.toml"))
+
+BASE = """
+[study]
+cases = 5
+seed = 3
+scenario = "b"
+"""
+
+
+@pytest.mark.parametrize(
+    "extra, key",
+    [
+        ("[plant]\nmass = 2.0\n", "plant.mass"),
+        ("[plants]\nm = 2.0\n", "plants"),
+        ("[study2]\n", "study2"),
+        ("[plant]\nm = -1.0\n", "plant.m"),
+        ("[plant]\nm = 'heavy'\n", "plant.m"),
+        ("[plant]\nm = {dist = 'normal', mean = 2.0, std = 0.5}\n", "plant.m"),
+        ("[plant]\nm = {dist = 'gamma', k = 2.0}\n", "plant.m.dist"),
+        ("[plant]\nm = {dist = 'uniform', low = 2.0}\n", "plant.m"),
+        ("[plant]\nm = {dist = 'uniform', low = 2.0, high = 3.0, mean = 1}\n", "plant.m"),
+        ("[plant]\nm = {grid = []}\n", "plant.m.grid"),
+        ("[plant]\nm = {grid = [1.0, -2.0]}\n", "plant.m.grid[1]"),
+        ("[simulation]\ndt = {dist = 'uniform', low = 1e-3, high = 2e-3}\n", "simulation.dt"),
+        ("[simulation]\ndt = 0.0\n", "simulation.dt"),
+        ("[simulation]\nsubsteps = 1.5\n", "simulation.substeps"),
+        ("[simulation]\nduration = 1.234\n", "simulation.duration"),
+        ("[loop]\ndiscretization = 'rk4'\n", "loop.discretization"),
+        ("[loop]\ncompensate_disturbance = 1\n", "loop.compensate_disturbance"),
+        ("[noise]\nstd = [1e-3, 1e-3]\n", "noise.std"),
+        ("[noise]\nstd = -1e-3\n", "noise.std"),
+        ("[disturbance.wind]\nvalue = 1.0\n", "disturbance.wind"),
+        ("[disturbance.turbulence]\nintensity = 'light'\n", "disturbance.turbulence"),
+        ("[disturbance.drag]\n[disturbance.turbulence]\nintensity = 'stormy'\n",
+         "disturbance.turbulence.intensity"),
+        ("[disturbance.drag]\n[disturbance.turbulence]\naltitude = 500.0\n",
+         "disturbance.turbulence.altitude"),
+        ("[metrics]\nsettle_time = 100.0\n", "metrics.settle_time"),
+        ("[loop]\ntilt_limit = 2.0\n", "loop.tilt_limit"),
+        ("[controller]\nposition_pole = {grid = [5.0, 0.0]}\n", "controller.position_pole"),
+    ],
+)  # fmt: skip
+def test_bad_configurations_name_the_key(extra, key):
+    with pytest.raises(ValueError, match=key.replace("[", r"\[").replace("]", r"\]")):
+        parse_study(BASE + extra)
+
+
+@pytest.mark.parametrize(
+    "study_table, key",
+    [
+        ("cases = 0", "study.cases"),
+        ("cases = 'many'", "study.cases"),
+        ("seed = -1", "study.seed"),
+        ("scenario = 'd'", "study.scenario"),
+        ("colour = 'red'", "study.colour"),
+    ],
+)
+def test_bad_study_table(study_table, key):
+    with pytest.raises(ValueError, match=key):
+        parse_study(f"[study]\n{study_table}\n")
+
+
+def test_invalid_toml_is_a_value_error():
+    with pytest.raises(ValueError, match="invalid TOML"):
+        parse_study("[study\ncases = 1")
+
+
+def test_specs_defaults_and_grid_order():
+    st = parse_study(
+        BASE
+        + """
+[simulation]
+dt = {grid = [0.01, 0.02]}
+duration = 2.0
+[metrics]
+settle_time = 1.0
+[plant]
+m = {dist = "normal", mean = 2.0, std = 0.1}
+[controller]
+position_pole = {grid = [4.0, 5.0, 6.0]}
+[disturbance.drag]
+mean_wind = [1.0, 0.0, 0.0]
+[disturbance.turbulence]
+intensity = {grid = ["light", "severe"]}
+"""
+    )
+    assert isinstance(st.specs["plant.m"], Dist)
+    assert isinstance(st.specs["simulation.dt"], Grid)
+    assert isinstance(st.specs["nominal.m"], Fixed)
+    # scenario (b): the paper's force sinusoids are the defaults
+    amp = st.specs["disturbance.sinusoid.amplitude"].value
+    np.testing.assert_array_equal(amp, [2.0, 2.0, 2.0, 0.0, 0.0, 0.0])
+    assert st.terms == ("sinusoid", "drag", "turbulence")
+    assert st.n_static_points == 2 and st.n_dynamic_points == 6
+    assert st.n_cases == 2 * 6 * 5
+    assert [g["simulation.dt"] for g in st.groups()] == [0.01, 0.02]
+    # turbulence intensities became W20 in m/s
+    w20 = [float(v) for v in st.specs["disturbance.turbulence.intensity"].values]
+    np.testing.assert_allclose(w20, [15 * 0.5144444444444445, 45 * 0.5144444444444445])
+    # chunks never straddle a compiled group
+    plan = plan_chunks(st, 7)
+    per = st.cases_per_group
+    assert all((a // per) == ((b - 1) // per) for a, b in plan)
+    assert sum(b - a for a, b in plan) == st.n_cases
+
+
+def test_sampling_is_per_case_and_order_free():
+    st = parse_study(
+        BASE
+        + """
+[plant]
+m = {dist = "normal", mean = 2.0, std = 0.1}
+Ix = {dist = "lognormal", median = 1.2, sigma = 0.05}
+[disturbance.sinusoid]
+phase = {dist = "uniform", low = 0.0, high = 6.283}
+[initial]
+estimate_scale = {grid = [1.0, 2.0]}
+"""
+    )
+    all_ = sample_inputs(st, np.arange(st.n_cases))
+    part = sample_inputs(st, [7, 2, 9])
+    for k in ("plant.m", "plant.Ix", "disturbance.sinusoid.phase", "sim_key", "grid_point"):
+        np.testing.assert_array_equal(part[k], all_[k][[7, 2, 9]])
+    assert np.all(all_["disturbance.sinusoid.phase"] >= 0)
+    assert np.all(all_["disturbance.sinusoid.phase"] <= 6.283)
+    assert len(np.unique(all_["disturbance.sinusoid.phase"])) == 6 * st.n_cases
+    np.testing.assert_array_equal(all_["initial.estimate_scale"], [1.0] * 5 + [2.0] * 5)
+    other = sample_inputs(parse_study(BASE.replace("seed = 3", "seed = 4")), [0])
+    assert other["sim_key"].tolist() != all_["sim_key"][:1].tolist()
+
+
+@pytest.mark.parametrize("path", SWEEPS, ids=[p.name for p in SWEEPS])
+def test_ready_made_sweeps_are_valid(path):
+    st = load_study(path)
+    assert st.n_cases >= 1
