@@ -201,7 +201,11 @@ def tune_mask(
 
 
 class ObjectiveWeights(eqx.Module):
-    """Weights of the objective's terms (see the module docstring); all $\\ge 0$."""
+    """Weights of the objective's terms (see the module docstring); all $\\ge 0$.
+
+    `chattering_limit` [N/s] with `chattering_penalty` $w_p$ adds
+    $w_p \\max(0, \\mathrm{TV}/T / \\text{limit} - 1)^2$: a soft constraint on the rotor
+    forces' total variation per second (0: off)."""
 
     tracking: float = 1.0
     estimation: float = 0.0
@@ -209,9 +213,12 @@ class ObjectiveWeights(eqx.Module):
     chattering: float = 0.0
     failure: float = 10.0
     settle: float = 2.0
+    chattering_limit: float = 0.0
+    chattering_penalty: float = 0.0
 
     def __check_init__(self):
-        for name in ("tracking", "estimation", "effort", "chattering", "failure", "settle"):
+        for name in ("tracking", "estimation", "effort", "chattering", "failure", "settle",
+                     "chattering_limit", "chattering_penalty"):
             check_range(f"ObjectiveWeights.{name}", getattr(self, name), low=0.0,
                         low_inclusive=True)  # fmt: skip
 
@@ -236,7 +243,7 @@ def run_metrics(
     segment: int = 200,
     checkpoint: bool = True,
 ) -> CaseMetrics:
-    """Simulate one case and accumulate the tuning metrics on the fly (no trajectory kept).
+    r"""Simulate one case and accumulate the tuning metrics on the fly (no trajectory kept).
 
     On a smoothed loop (`loop.observer.smoothing` $> 0$) the rotor forces' total variation
     uses the same width in a smooth $|\cdot|$. The horizon is scanned in segments of
@@ -294,7 +301,7 @@ def run_metrics(
 
 
 def _abs(x, eps: float):
-    """$|x|$, or its smooth surrogate $\sqrt{x^2 + \varepsilon^2} - \varepsilon$ when
+    """$|x|$, or its smooth surrogate $\\sqrt{x^2 + \varepsilon^2} - \varepsilon$ when
     $\varepsilon > 0$."""
     if eps > 0.0:
         return jnp.sqrt(x * x + eps * eps) - eps
@@ -309,6 +316,11 @@ def case_objective(m: CaseMetrics, w: ObjectiveWeights) -> Array:
         + w.effort * m.mean_effort
         + w.chattering * m.chattering
         + w.failure * m.lost_fraction
+        + (
+            w.chattering_penalty * jnp.maximum(m.chattering / w.chattering_limit - 1.0, 0.0) ** 2
+            if w.chattering_limit > 0
+            else 0.0
+        )
     )
 
 
@@ -341,7 +353,7 @@ class Tuner(eqx.Module):
     weights: ObjectiveWeights = eqx.field(static=True)
     how: str = eqx.field(static=True, default="mean")
     level: float = eqx.field(static=True, default=0.9)
-    smoothing: float = eqx.field(static=True, default=1e-3)
+    smoothing: float = eqx.field(static=True, default=1e-2)
     segment: int = eqx.field(static=True, default=200)
     mode: str = eqx.field(static=True, default="reverse")
 
@@ -522,13 +534,16 @@ TUNING_KEYS = {
     "w_chattering": (float, (0.0, True), None),
     "w_failure": (float, (0.0, True), None),
     "settle": (float, (0.0, True), None),
+    "chattering_ratio": (float, (0.0, True), None),
+    "chattering_penalty": (float, (0.0, True), None),
     "tune": (list, TUNABLE, None),
 }
 TUNING_DEFAULTS = dict(
     train_cases=16, valid_cases=16, test_cases=64, test_seed_offset=1000, steps=20,
-    learning_rate=0.05, eval_every=2, smoothing=1e-3, segment=200, aggregate="mean",
+    learning_rate=0.1, eval_every=2, smoothing=1e-2, segment=200, aggregate="mean",
     level=0.9, mode="forward", cma_popsize=6, cma_sigma=0.3, w_tracking=1.0,
     w_estimation=0.0, w_effort=0.0, w_chattering=0.0, w_failure=10.0, settle=2.0,
+    chattering_ratio=1.2, chattering_penalty=1.0,
     tune=["gamma", "alpha", "position_poles", "yaw_poles"],
 )  # fmt: skip
 
@@ -681,15 +696,22 @@ def run_tuning(path: str | Path, out: str | Path, *, steps: int | None = None,
     _, valid, _ = study_batch(study, np.arange(n_tr, n_tr + n_va))
     test_study = _with_seed(study, study.seed + opts["test_seed_offset"])
     _, test, _ = study_batch(test_study, np.arange(min(n_te, test_study.n_cases)))
+    paper = TunableGains.paper()
+    limit = 0.0
+    if opts["chattering_ratio"] > 0:
+        # the soft constraint: at most `chattering_ratio` times the paper gains' chattering
+        ref = eqx.filter_jit(batch_metrics)(paper.apply(base), train, config, opts["settle"],
+                                            opts["segment"], False)  # fmt: skip
+        limit = opts["chattering_ratio"] * float(np.mean(np.asarray(ref.chattering)))
     weights = ObjectiveWeights(
         tracking=opts["w_tracking"], estimation=opts["w_estimation"], effort=opts["w_effort"],
         chattering=opts["w_chattering"], failure=opts["w_failure"], settle=opts["settle"],
+        chattering_limit=limit, chattering_penalty=opts["chattering_penalty"],
     )  # fmt: skip
     tuner = Tuner(base=base, config=config, weights=weights, how=opts["aggregate"],
                   level=opts["level"], smoothing=opts["smoothing"], segment=opts["segment"],
                   mode=opts["mode"])  # fmt: skip
     mask = tune_mask(**{k: (k in opts["tune"]) for k in TUNABLE})
-    paper = TunableGains.paper()
 
     def say(tag):
         def cb(row):
@@ -724,7 +746,8 @@ def run_tuning(path: str | Path, out: str | Path, *, steps: int | None = None,
     rows = {"paper": evaluate(paper), "gradient": evaluate(grad_gains), "cma": evaluate(cma_gains)}
     table_rows, md = held_out_table(rows)
     summary = dict(
-        options=opts, budget_sims=budget, wall_gradient_s=t_grad, wall_cma_s=t_cma,
+        options=opts, chattering_limit=limit, budget_sims=budget, wall_gradient_s=t_grad,
+        wall_cma_s=t_cma,
         history_gradient=grad_hist, history_cma=cma_hist, held_out=table_rows,
         gains={"paper": paper.to_dict(), "gradient": grad_gains.to_dict(),
                "cma": cma_gains.to_dict()},

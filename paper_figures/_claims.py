@@ -134,8 +134,8 @@ def compute_claims(datasets: dict) -> list[dict]:
                 number=", ".join(f"{k} {_fmt(v, '.2f')}" for k, v in vals.items()),
                 values={**vals, "active": act},
                 rule=f"holds if every active channel < {REL_TOL:g}, partly if some, "
-                "otherwise (or with no active channel) does not hold",
-                verdict=_verdict(n_ok, len(act)),
+                "does not hold if none; not testable without an active channel",
+                verdict=_verdict(n_ok, len(act)) if act else "not testable",
             )
         )
     # observer bound after each switch

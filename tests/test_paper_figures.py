@@ -50,7 +50,7 @@ def test_claims_recomputed_from_saved_datasets(quick_out):
     for r, s in zip(rows, stated, strict=True):
         assert r["claim"] == s["claim"]
         assert r["verdict"] == s["verdict"]
-        assert r["verdict"] in ("holds", "holds partly", "does not hold")
+        assert r["verdict"] in ("holds", "holds partly", "does not hold", "not testable")
         assert _close(r["values"], s["values"]), r["claim"]
 
 

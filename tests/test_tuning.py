@@ -62,7 +62,7 @@ def test_tuning_file_is_validated():
     with pytest.raises(ValueError, match="tuning.stepz"):
         parse_tuning(text + "stepz = 3\n")
     with pytest.raises(ValueError, match="tuning.learning_rate"):
-        parse_tuning(text.replace("learning_rate = 0.05", "learning_rate = -1.0"))
+        parse_tuning(text.replace("learning_rate = 0.1", "learning_rate = -1.0"))
     with pytest.raises(ValueError, match="tuning.tune"):
         parse_tuning(text.replace('tune = ["gamma",', 'tune = ["lambda",'))
 
