@@ -142,5 +142,10 @@ estimate_scale = {grid = [1.0, 2.0]}
 
 @pytest.mark.parametrize("path", SWEEPS, ids=[p.name for p in SWEEPS])
 def test_ready_made_sweeps_are_valid(path):
-    st = load_study(path)
+    if "[tuning]" in path.read_text():  # a tuning file: a study plus its [tuning] table
+        from hosmjax._tuning import parse_tuning
+
+        _, st = parse_tuning(path.read_text())
+    else:
+        st = load_study(path)
     assert st.n_cases >= 1
