@@ -239,10 +239,12 @@ def _fig_forces(ds, name):
             ax = axes[i, j]
             f = ds.rotor_forces.sel(case=case, rotor=r).values
             _envelope(ax, t, f, f"C{i}", label="bin mean (band: min-max)")
-            late = t >= min(3.0, 0.5 * t[-1])
-            lo, hi = np.percentile(f[late], [0.5, 99.5])
-            pad = 0.1 * (hi - lo) + 0.05
-            ax.set_ylim(lo - pad, hi + pad)
+            if j == len(ds.case.values) - 1:  # rows share y: one range over every column
+                late = t >= min(3.0, 0.5 * t[-1])
+                both = ds.rotor_forces.sel(rotor=r).values[:, late]
+                lo, hi = np.percentile(both, [0.5, 99.5])
+                pad = 0.1 * (hi - lo) + 0.05
+                ax.set_ylim(lo - pad, hi + pad)
             if j == 0:
                 ax.set_ylabel(f"${r[0]}_{r[1]}$ [N]")
             if i == 0 and j == 0:
@@ -256,8 +258,8 @@ def _fig_forces(ds, name):
                 ins.set_xticks([30.0, 30.25, 30.5])
         axes[-1, j].set_xlabel("time [s]")
     fig.suptitle(CAPTIONS[name] + " (logged every 10 ms)\n"
-                 "y range: 0.5-99.5 % of t > 3 s, so the switch transients of the literal "
-                 "reading are clipped (their size is in the claims)")
+                 "y range: 0.5-99.5 % of t > 3 s; the literal reading's switch transients\n"
+                 "are clipped (their size is in the claims report)", fontsize=10)
     return fig
 
 
