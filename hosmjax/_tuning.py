@@ -369,6 +369,11 @@ class Tuner(eqx.Module):
         m = batch_metrics(loop, cases, self.config, self.weights.settle, self.segment, checkpoint)
         return aggregate(case_objective(m, self.weights), self.how, self.level)
 
+    def exact_loss(self, gains: TunableGains, cases: Case) -> Array:
+        """The objective on the exact loop, `inf` where it is not finite (a candidate's
+        score for validation and for the derivative-free search)."""
+        return _finite_loss(self.loss(gains, cases, smooth=False))
+
     def value_and_grad(self, params: TunableGains, frozen: TunableGains, cases: Case):
         """The smoothed objective and its gradient with respect to the tuned leaves `params`
         (`eqx.partition` of the gains): reverse mode through the checkpointed scan, or
@@ -420,12 +425,13 @@ def tune_gradient(
     def grad_step(params, state):
         loss, g = tuner.value_and_grad(params, frozen, train)
         g = jax.tree_util.tree_map(lambda a: jnp.where(jnp.isfinite(a), a, 0.0), g)
-        updates, state = opt.update(g, state, params)
+        # optax mixes its int32 step count with floats: allow standard promotion there even
+        # when the user runs with jax_numpy_dtype_promotion="strict"
+        with jax.numpy_dtype_promotion("standard"):
+            updates, state = opt.update(g, state, params)
         return eqx.apply_updates(params, updates), state, loss
 
-    @eqx.filter_jit
-    def exact(gains_, cases):
-        return _finite_loss(tuner.loss(gains_, cases, smooth=False))
+    exact = eqx.filter_jit(tuner.exact_loss)
 
     history: list[dict] = []
     t0 = time.perf_counter()
@@ -475,9 +481,7 @@ def tune_cma(
     params, frozen = eqx.partition(gains, mask)
     flat, unravel = jax.flatten_util.ravel_pytree(params)
 
-    @eqx.filter_jit
-    def exact(gains_, cases):
-        return _finite_loss(tuner.loss(gains_, cases, smooth=False))
+    exact = eqx.filter_jit(tuner.exact_loss)
 
     def to_gains(v):
         return eqx.combine(unravel(jnp.asarray(v)), frozen)

@@ -110,3 +110,20 @@ def test_reverse_mode_equals_forward_mode(small_problem):
     a, _ = jax.flatten_util.ravel_pytree(out["forward"][1])
     b, _ = jax.flatten_util.ravel_pytree(out["reverse"][1])
     np.testing.assert_allclose(a, b, rtol=1e-8, atol=1e-12)
+
+
+def test_gradient_and_cma_tuning_keep_the_best_validated_gains(small_problem):
+    cases, cfg, weights = small_problem
+    tuner = hj.Tuner(base=hj.paper_loop(), config=cfg, weights=weights, smoothing=1e-2,
+                     segment=50, mode="forward")  # fmt: skip
+    paper = hj.TunableGains.paper()
+    exact = eqx.filter_jit(tuner.exact_loss)
+    start = float(exact(paper, cases))
+    for tune, kwargs in ((hj.tune_gradient, dict(steps=2, eval_every=1)),
+                         (hj.tune_cma, dict(budget=9, popsize=4))):  # fmt: skip
+        best, history = tune(tuner, paper, cases, cases, **kwargs)
+        valid = [r["valid"] for r in history if "valid" in r]
+        assert valid[0] == pytest.approx(start, rel=1e-12)
+        # the returned gains are the best validated ones, evaluated on the exact loop
+        assert float(exact(best, cases)) == pytest.approx(min(valid), rel=1e-12)
+        assert history[-1]["sims"] <= kwargs.get("budget", 10**9)
