@@ -20,55 +20,25 @@ import json
 import os
 import platform
 import statistics
+import sys
 import time
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-import sympy as sp
 
 import hosmjax as hj
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "tests"))
+from symbolic_quadrotor import symbolic_lie_terms  # noqa: E402  (the test's derivation)
 
 PRM = dict(m=1.7, Ix=0.93, Iy=1.31, Iz=2.05, d=0.13, g=9.81)
 
 
 def symbolic_terms(*, cse: bool = True):
-    """b(x) and Delta(x) by symbolic differentiation (as in tests/test_lie.py), as a jax fn."""
-    X = sp.symbols("x0 y0 z0 psi theta phi u0 v0 w0 p q r zeta xi")
-    m, Ix, Iy, Iz, d, g = sp.symbols("m Ix Iy Iz d g", positive=True)
-    x0, y0, z0, psi, th, ph, u0, v0, w0, p, q, r, ze, xi = X
-    S, C, T = sp.sin, sp.cos, sp.tan
-    M = sp.Matrix(
-        [[0, S(ph) / C(th), C(ph) / C(th)], [0, C(ph), -S(ph)], [1, S(ph) * T(th), C(ph) * T(th)]]
-    )
-    eta = M * sp.Matrix([p, q, r])
-    acc = sp.Matrix(
-        [
-            -(C(ph) * C(psi) * S(th) + S(ph) * S(psi)) * ze / m,
-            -(C(ph) * S(th) * S(psi) - C(psi) * S(ph)) * ze / m,
-            g - C(th) * C(ph) * ze / m,
-        ]
-    )
-    J = sp.diag(Ix, Iy, Iz)
-    w = sp.Matrix([p, q, r])
-    wd = J.inv() * (-w.cross(J * w))
-    f = sp.Matrix([u0, v0, w0, *eta, *acc, *wd, xi, 0])
-    G = sp.zeros(14, 4)
-    G[13, 0], G[9, 1], G[10, 2], G[11, 3] = 1, d / Ix, d / Iy, 1 / Iz
-    xv = sp.Matrix(X)
-
-    def lie(expr, field):
-        return (sp.Matrix([expr]).jacobian(xv) * field)[0]
-
-    b, D = [], []
-    for hi, ri in zip([x0, y0, z0, psi], [4, 4, 4, 2], strict=True):
-        e = hi
-        for _ in range(ri - 1):
-            e = lie(e, f)
-        b.append(lie(e, f))
-        D.append([lie(e, G[:, j]) for j in range(4)])
-    fn = sp.lambdify([X, (m, Ix, Iy, Iz, d, g)], [b, D], modules="jax", cse=cse)
+    """b(x) and Delta(x) by symbolic differentiation (tests/symbolic_quadrotor.py), as a jax fn."""
+    fn = symbolic_lie_terms(modules="jax", cse=cse)
 
     def terms(x, params):
         prm = (params.m, params.Ix, params.Iy, params.Iz, params.d, params.g)
