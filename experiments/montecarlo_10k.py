@@ -17,9 +17,7 @@ import resource
 import time
 from pathlib import Path
 
-import hosmjax  # noqa: F401  (float64)
-from hosmjax._montecarlo import report, run_study
-from hosmjax._study import load_study, parse_study
+from hosmjax import load_study, parse_study, report, run_study
 
 STUDY = Path(__file__).resolve().parents[1] / "sweeps" / "montecarlo_10k.toml"
 

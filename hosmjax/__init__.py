@@ -9,7 +9,13 @@ import jax as _jax
 
 _jax.config.update("jax_enable_x64", True)
 
-from ._controller import ControllerGains, inner_loop, outer_loop, poly_from_poles
+from ._controller import (
+    ControllerGains,
+    inner_loop,
+    outer_loop,
+    poly_from_poles,
+    solve_decoupling,
+)
 from ._dataset import describe, read_dataset, trajectory_dataset, write_dataset
 from ._differentiator import LevantDifferentiator, differentiate, standard_gains
 from ._disturbances import (
@@ -111,9 +117,11 @@ from ._tuning import (
     aggregate,
     batch_metrics,
     load_gains,
+    parse_tuning,
     run_metrics,
     run_tuning,
     save_gains,
+    study_batch,
     tune_cma,
     tune_gradient,
     tune_mask,
@@ -188,10 +196,12 @@ __all__ = [
     "hover_state",
     "initial_state",
     "inner_loop",
+    "solve_decoupling",
     "input_matrix",
     "lie_derivatives",
     "lie_terms",
     "load_gains",
+    "parse_tuning",
     "load_study",
     "merge_chunks",
     "outer_loop",
@@ -224,6 +234,7 @@ __all__ = [
     "sample_inputs",
     "save_figure",
     "save_gains",
+    "study_batch",
     "scenario_disturbance",
     "simulate",
     "simulate_batch",

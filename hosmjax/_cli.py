@@ -41,7 +41,8 @@ def _cmd_simulate(args) -> int:
 def _cmd_figures(args) -> int:
     from paper_figures import main as figures_main
 
-    return figures_main(["--out", args.out] + (["--quick"] if args.quick else []))
+    argv = ["--out", args.out] + (["--quick"] if args.quick else [])
+    return figures_main(argv + (["--gains", args.gains] if args.gains else []))
 
 
 def _cmd_montecarlo(args) -> int:
@@ -59,9 +60,9 @@ def _cmd_montecarlo(args) -> int:
             jax.distributed.initialize(**kw)
         except RuntimeError as exc:
             raise ValueError(
-                f"{exc} Importing hosmjax starts the backend: launch with `python -c \"import "
+                f'{exc} Importing hosmjax starts the backend: launch with `python -c "import '
                 "jax; jax.distributed.initialize(); from hosmjax._cli import main; "
-                "main()\" montecarlo ...` (see hosmjax._montecarlo)"
+                'main()" montecarlo ...` (see hosmjax._montecarlo)'
             ) from None
     from ._montecarlo import report, run_study
     from ._study import load_study
@@ -76,6 +77,7 @@ def _cmd_montecarlo(args) -> int:
         force=args.force,
         n_devices=args.devices,
         progress=not args.no_progress,
+        gains=args.gains,
     )
     if ds is None:  # not process 0 of a multi-host run
         return 0
@@ -112,6 +114,36 @@ def _cmd_tune(args) -> int:
     return 0
 
 
+def _cmd_bench(args) -> int:
+    """Run the benchmark suite `experiments/benchmarks/suite.py` of the repository in a fresh
+    process, with the host split into one XLA device per core (this must be set before JAX
+    starts, and importing hosmjax starts it)."""
+    import os
+    import subprocess
+
+    candidates = [Path.cwd(), Path(__file__).resolve().parents[1]]
+    suite = next(
+        (c / "experiments" / "benchmarks" / "suite.py" for c in candidates
+         if (c / "experiments" / "benchmarks" / "suite.py").is_file()),
+        None,
+    )  # fmt: skip
+    if suite is None:
+        raise ValueError(
+            "bench: experiments/benchmarks/suite.py not found; run from a checkout of the "
+            "hosmjax repository"
+        )
+    env = dict(os.environ)
+    if "xla_force_host_platform_device_count" not in env.get("XLA_FLAGS", ""):
+        n = args.devices or os.cpu_count() or 1
+        env["XLA_FLAGS"] = (
+            env.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={n}"
+        ).strip()
+    cmd = [sys.executable, str(suite), "--out", args.out, *args.suite_args]
+    if args.quick:
+        cmd.append("--quick")
+    return subprocess.run(cmd, env=env, check=False).returncode
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="hosmjax", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -129,7 +161,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--derivatives", choices=("observer", "true", "finite_difference"), default="observer"
     )
     s.add_argument("--inner-state", choices=("reconstructed", "true"), default="reconstructed")
-    s.add_argument("--noise", type=float, default=0.0, help="measurement noise std [m, rad]")
+    s.add_argument(
+        "--noise", type=float, default=None, help="measurement noise std [m, rad] (default none)"
+    )
     s.add_argument("--gains", default=None, help="gains JSON written by `hosmjax tune`")
     s.set_defaults(func=_cmd_simulate)
 
@@ -142,6 +176,7 @@ def build_parser() -> argparse.ArgumentParser:
     f = sub.add_parser("figures", help="reproduce the paper's section V figures")
     f.add_argument("--out", default="paper_figures/out")
     f.add_argument("--quick", action="store_true", help="short horizon (smoke test)")
+    f.add_argument("--gains", default=None, help="gains JSON written by `hosmjax tune`")
     f.set_defaults(func=_cmd_figures)
 
     mc = sub.add_parser("montecarlo", help="run (or resume) a Monte Carlo study from a TOML file")
@@ -154,12 +189,27 @@ def build_parser() -> argparse.ArgumentParser:
     mc.add_argument("--no-progress", action="store_true", help="no progress bar")
     mc.add_argument("--no-plots", action="store_true", help="print the table only")
     mc.add_argument(
+        "--gains",
+        default=None,
+        help="gains JSON written by `hosmjax tune` (replaces the study's observer and "
+        "controller gains; a resumed study needs the same file)",
+    )
+    mc.add_argument(
         "--distributed", action="store_true", help="jax.distributed.initialize() (auto-detect)"
     )
     mc.add_argument("--coordinator", default=None, help="HOST:PORT of process 0 (multi-host)")
     mc.add_argument("--num-processes", type=int, default=None)
     mc.add_argument("--process-id", type=int, default=None)
     mc.set_defaults(func=_cmd_montecarlo)
+
+    b = sub.add_parser("bench", help="benchmark suite: throughput, stages, NumPy yardstick")
+    b.add_argument("--out", default="experiments/benchmarks/results/suite.json")
+    b.add_argument("--quick", action="store_true", help="small sizes (smoke run)")
+    b.add_argument("--devices", type=int, default=None, help="host devices (default: cores)")
+    b.add_argument(
+        "suite_args", nargs=argparse.REMAINDER, help="passed to the suite (e.g. --sizes 4096)"
+    )
+    b.set_defaults(func=_cmd_bench)
 
     r = sub.add_parser("report", help="summarise a Monte Carlo study directory")
     r.add_argument("dir", help="output directory of `hosmjax montecarlo`")

@@ -102,9 +102,51 @@ def outer_loop(
     yaw uses columns 0-1 only); `reference_top` $= (x_d'''', y_d'''', z_d'''', \psi_d'')$;
     `disturbance_estimate` $= \hat\xi$ (the filtered injections, zero to switch it off).
     """
-    pos = reference_top[:3] - error_derivatives[:3, :4] @ gains.position
-    yaw = reference_top[3] - error_derivatives[3, :2] @ gains.yaw
+    # written as sums of products (a small matrix product is a batched `dot` under `vmap`)
+    pos = reference_top[:3] - jnp.sum(error_derivatives[:3, :4] * gains.position, axis=-1)
+    yaw = reference_top[3] - jnp.sum(error_derivatives[3, :2] * gains.yaw, axis=-1)
     return jnp.concatenate([pos, yaw[None]]) - disturbance_estimate
+
+
+def solve_decoupling(delta: Float[Array, "4 4"], rhs: Float[Array, "4"]) -> Float[Array, "4"]:
+    r"""$\Delta^{-1} r$ by block elimination, written out elementwise (no LAPACK call).
+
+    With $\Delta = \begin{pmatrix} P & q \\ s^\top & d \end{pmatrix}$ ($P$ the 3x3 block of
+    the positions and the inputs $\bar u_1, u_2, u_3$), $P^{-1}$ by its adjugate and the
+    Schur complement $\sigma = d - s^\top P^{-1} q$:
+    $\bar u_4 = (r_4 - s^\top P^{-1} r_{1:3}) / \sigma$,
+    $\bar u_{1:3} = P^{-1} (r_{1:3} - q\,\bar u_4)$.
+
+    For the quadrotor $P = -\tfrac1m R\,\operatorname{diag}$-like (the yaw torque does not
+    reach the positions at order 4, so $q = 0$), invertible exactly when $\Delta$ is
+    ($\zeta \ne 0$, $C_\theta \ne 0$); the result agrees with `jnp.linalg.solve` to the
+    rounding of a well-conditioned 4x4 solve (tested). A batched LAPACK solve of 4x4 systems
+    costs about 0.7 us per case on the reference CPU; this costs a few tens of ns."""
+    P = [[delta[i, j] for j in range(3)] for i in range(3)]
+    # adjugate of P (transpose of the cofactor matrix)
+    c00 = P[1][1] * P[2][2] - P[1][2] * P[2][1]
+    c01 = P[1][2] * P[2][0] - P[1][0] * P[2][2]
+    c02 = P[1][0] * P[2][1] - P[1][1] * P[2][0]
+    c10 = P[0][2] * P[2][1] - P[0][1] * P[2][2]
+    c11 = P[0][0] * P[2][2] - P[0][2] * P[2][0]
+    c12 = P[0][1] * P[2][0] - P[0][0] * P[2][1]
+    c20 = P[0][1] * P[1][2] - P[0][2] * P[1][1]
+    c21 = P[0][2] * P[1][0] - P[0][0] * P[1][2]
+    c22 = P[0][0] * P[1][1] - P[0][1] * P[1][0]
+    det = P[0][0] * c00 + P[0][1] * c01 + P[0][2] * c02
+    adj = ((c00, c10, c20), (c01, c11, c21), (c02, c12, c22))
+
+    def p_inv(v):
+        return [(adj[i][0] * v[0] + adj[i][1] * v[1] + adj[i][2] * v[2]) / det for i in range(3)]
+
+    q = [delta[0, 3], delta[1, 3], delta[2, 3]]
+    s = [delta[3, 0], delta[3, 1], delta[3, 2]]
+    r = [rhs[0], rhs[1], rhs[2]]
+    w = p_inv(q)
+    y = p_inv(r)
+    sigma = delta[3, 3] - (s[0] * w[0] + s[1] * w[1] + s[2] * w[2])
+    u4 = (rhs[3] - (s[0] * y[0] + s[1] * y[1] + s[2] * y[2])) / sigma
+    return jnp.stack([y[0] - w[0] * u4, y[1] - w[1] * u4, y[2] - w[2] * u4, u4])
 
 
 def inner_loop(
@@ -113,9 +155,9 @@ def inner_loop(
     r"""$\bar u = \Delta^{-1} (v - b)$ (eq. (12)), NaN-free where `ok` is false.
 
     Where the case is flagged singular, $\Delta$ is replaced by the identity so that no NaN
-    or Inf is produced; the caller freezes such a case.
+    or Inf is produced; the caller freezes such a case. The solve is `solve_decoupling`.
     """
     eye = jnp.eye(4, dtype=delta.dtype)
     delta_safe = jnp.where(ok, delta, eye)
     rhs = jnp.where(ok, v - b, jnp.zeros_like(b))
-    return jnp.linalg.solve(delta_safe, rhs)
+    return solve_decoupling(delta_safe, rhs)

@@ -14,6 +14,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
+from ._fastmath import sin
 from ._validation import check_choice, check_range
 
 READINGS = ("literal", "delayed")
@@ -101,7 +102,7 @@ class SwitchedSinusoid(AbstractDisturbance):
 
     def __call__(self, t, x, wind):
         shift = self.delayed * self.switch_time
-        value = self.amplitude * jnp.sin(self.frequency * (t - shift) + self.phase)
+        value = self.amplitude * sin(self.frequency * (t - shift) + self.phase)
         return jnp.where(t >= self.switch_time, value, 0.0)
 
 

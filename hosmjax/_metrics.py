@@ -222,6 +222,13 @@ def summary_table(ds, percentiles=PERCENTILES) -> str:
         "status counts: "
         + ", ".join(f"{name} {int(np.sum(status == c))}" for c, name in enumerate(STATUS_NAMES)),
     ]
+    if ds.attrs.get("gains"):
+        import json
+
+        from ._tuning import describe_gains
+
+        lines.insert(1, f"gains: tuned, from {ds.attrs.get('gains_source') or '?'}: "
+                        f"{describe_gains(json.loads(ds.attrs['gains']))}")  # fmt: skip
     ok = status == 0
     head = f"{'metric (ok cases)':<26}" + "".join(f"{'p' + str(p):>11}" for p in percentiles)
     lines += ["", head + f"{'max':>11}", "-" * len(head + " " * 11)]

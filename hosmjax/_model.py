@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
+from ._fastmath import sincos
 from ._validation import check_range
 
 STATE_NAMES: tuple[str, ...] = (
@@ -77,8 +78,8 @@ class QuadrotorParams(eqx.Module):
 
 def euler_rate_matrix(theta, phi) -> Float[Array, "3 3"]:
     r"""$M(\theta, \phi)$ of (1)-(3): $(\psi', \theta', \phi') = M (p, q, r)$."""
-    st, ct = jnp.sin(theta), jnp.cos(theta)
-    sp, cp = jnp.sin(phi), jnp.cos(phi)
+    st, ct = sincos(theta)
+    sp, cp = sincos(phi)
     zero = jnp.zeros_like(theta)
     one = jnp.ones_like(theta)
     return jnp.stack(
@@ -96,8 +97,8 @@ def euler_rate_matrix_inverse(theta, phi) -> Float[Array, "3 3"]:
     $p = \phi' - S_\theta \psi'$, $q = C_\phi \theta' + S_\phi C_\theta \psi'$,
     $r = -S_\phi \theta' + C_\phi C_\theta \psi'$.
     """
-    st, ct = jnp.sin(theta), jnp.cos(theta)
-    sp, cp = jnp.sin(phi), jnp.cos(phi)
+    st, ct = sincos(theta)
+    sp, cp = sincos(phi)
     zero = jnp.zeros_like(theta)
     one = jnp.ones_like(theta)
     return jnp.stack(
@@ -111,10 +112,21 @@ def euler_rate_matrix_inverse(theta, phi) -> Float[Array, "3 3"]:
 
 def thrust_direction(psi, theta, phi) -> Float[Array, "3"]:
     r"""Unit vector $R e_3$ such that the thrust force is $-\zeta R e_3$ (equations (4)-(6))."""
-    spsi, cpsi = jnp.sin(psi), jnp.cos(psi)
-    st, ct = jnp.sin(theta), jnp.cos(theta)
-    sp, cp = jnp.sin(phi), jnp.cos(phi)
+    spsi, cpsi = sincos(psi)
+    st, ct = sincos(theta)
+    sp, cp = sincos(phi)
     return jnp.stack([cp * cpsi * st + sp * spsi, cp * st * spsi - cpsi * sp, ct * cp])
+
+
+def euler_rates(theta, phi, w: Float[Array, "3"]) -> Float[Array, "3"]:
+    r"""$M(\theta, \phi)\,\omega$ written out: with $a = S_\phi q + C_\phi r$,
+    $\psi' = a / C_\theta$, $\theta' = C_\phi q - S_\phi r$, $\phi' = p + a\,S_\theta / C_\theta$
+    (equations (1)-(3))."""
+    st, ct = sincos(theta)
+    sp, cp = sincos(phi)
+    p, q, r = w[0], w[1], w[2]
+    a = sp * q + cp * r
+    return jnp.stack([a / ct, cp * q - sp * r, p + a * st / ct])
 
 
 def quadrotor_rhs(
@@ -133,18 +145,36 @@ def quadrotor_rhs(
     \quad \zeta' = \xi,\quad \xi' = \bar u_1.$$
 
     `A = (A_x, A_y, A_z, A_p, A_q, A_r)` are the aerodynamic disturbance forces [N] and
-    moments [N m]. The right-hand side is affine in `u`.
+    moments [N m]. The right-hand side is affine in `u`. Evaluated by one `jax.jit`-ed
+    function, so that the nested `jvp`s of the loop trace it once.
     """
+    return _quadrotor_rhs(x, u, A, params)
+
+
+@jax.jit
+def _quadrotor_rhs(x, u, A, params):
     psi, theta, phi = x[3], x[4], x[5]
     vel = x[6:9]
     w = x[9:12]
     zeta, xi = x[12], x[13]
-    euler_dot = euler_rate_matrix(theta, phi) @ w
-    gravity = jnp.stack([jnp.zeros_like(zeta), jnp.zeros_like(zeta), params.m * params.g])
-    acc = (A[0:3] + gravity - zeta * thrust_direction(psi, theta, phi)) / params.m
-    inertia = jnp.stack([params.Ix, params.Iy, params.Iz])
-    torque = A[3:6] + jnp.stack([params.d * u[1], params.d * u[2], u[3]])
-    w_dot = (-jnp.cross(w, inertia * w) + torque) / inertia
+    # Written out componentwise: small matrix products and `cross` become batched `dot`s
+    # and copies under `vmap`, which XLA cannot fuse with the rest of the step.
+    euler_dot = euler_rates(theta, phi, w)
+    n = thrust_direction(psi, theta, phi)
+    m = params.m
+    acc = jnp.stack(
+        [(A[0] - zeta * n[0]) / m, (A[1] - zeta * n[1]) / m, (A[2] - zeta * n[2]) / m + params.g]
+    )
+    p, q, r = w[0], w[1], w[2]
+    Ix, Iy, Iz = params.Ix, params.Iy, params.Iz
+    # J w' = -w x (J w) + torque with J = diag(Ix, Iy, Iz)
+    w_dot = jnp.stack(
+        [
+            ((Iy - Iz) * q * r + A[3] + params.d * u[1]) / Ix,
+            ((Iz - Ix) * p * r + A[4] + params.d * u[2]) / Iy,
+            ((Ix - Iy) * p * q + A[5] + u[3]) / Iz,
+        ]
+    )
     return jnp.concatenate([vel, euler_dot, acc, w_dot, jnp.stack([xi, u[0]])])
 
 
@@ -164,7 +194,7 @@ def input_matrix(x: Float[Array, "14"], params: QuadrotorParams) -> Float[Array,
 def output(x: Float[Array, "14"], params: QuadrotorParams | None = None) -> Float[Array, "4"]:
     r"""Measured outputs $h(x) = (x_0, y_0, z_0, \psi)$."""
     del params
-    return x[jnp.array([0, 1, 2, 3])]
+    return x[0:4]
 
 
 def _rotor_matrix(C) -> Float[Array, "4 4"]:

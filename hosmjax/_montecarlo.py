@@ -19,6 +19,13 @@ Resuming. The output directory holds ``study.toml`` (the configuration text). A 
 computes only the missing ones; a finished study (``results.nc`` present) is returned as is.
 Without ``resume`` or ``force`` an existing study is never overwritten; ``force`` deletes it.
 
+Tuned gains. ``run_study(..., gains=FILE)`` (``hosmjax montecarlo --gains FILE``) runs every
+case with the observer and controller gains of a gains file written by ``hosmjax tune``
+(`save_gains`) in place of the study's ``loop.filter_time_constant`` and
+``controller.*_pole`` and the paper's $\gamma$, $\alpha$. The record is kept as
+``OUT/gains.json`` (itself a gains file) and in the datasets' attributes ``gains`` (the
+values, JSON) and ``gains_source``; a study resumes only with the gains it started with.
+
 Several hosts (a cluster). Start one process per host (or per device group) with the same
 arguments and a shared output directory, e.g. under SLURM::
 
@@ -95,9 +102,13 @@ from ._study import (
     parse_study,
     static_value,
 )
+from ._tuning import LOOP_GAINS_KEYS, describe_gains, gains_record, same_gains
 from ._turbulence import DrydenTurbulence
 
 CHUNK_RE = re.compile(r"cases_(\d{8})_(\d{8})\.nc$")
+GAINS_FILE = "gains.json"
+GAIN_QUANTITIES = ("loop.filter_time_constant", "controller.position_pole", "controller.yaw_pole")
+"""The study quantities that a gains file (``run_study(..., gains=...)``) replaces."""
 PARAM_NAMES = ("m", "Ix", "Iy", "Iz", "d", "C")
 COORDS = {
     "output": list(OUTPUT_NAMES),
@@ -163,27 +174,43 @@ def _draw(spec: Dist, keys, qid: int, shape) -> np.ndarray:
 # --------------------------------------------------------------------------------------
 # One case
 # --------------------------------------------------------------------------------------
-def build_case(terms: tuple[str, ...], statics: dict, s: dict) -> tuple[ClosedLoop, Case]:
+def build_case(
+    terms: tuple[str, ...], statics: dict, s: dict, gains: dict | None = None
+) -> tuple[ClosedLoop, Case]:
     r"""The design and the case of one set of sampled inputs `s` (arrays, traced or not).
 
     The gains are those of $(s + p)^4 = s^4 + 4p s^3 + 6p^2 s^2 + 4p^3 s + p^4$ and
-    $(s + q)^2$ with $p$, $q$ = ``controller.position_pole``, ``controller.yaw_pole``; the
-    plant starts at rest in hover (thrust $m g$ of the true mass) at the initial position;
-    the observer's initial errors are ``estimate_scale`` times the offsets."""
+    $(s + q)^2$ with $p$, $q$ = ``controller.position_pole``, ``controller.yaw_pole``, and
+    the observer's are the paper's with ``loop.filter_time_constant``; with `gains` (a
+    mapping with the keys `LOOP_GAINS_KEYS`, e.g. `TunableGains.to_dict()`) the observer's
+    $\gamma$, $\alpha$, filter time constant and the controller's $\lambda$ are these
+    instead (as `TunableGains.apply` sets them). The plant starts at rest in hover (thrust
+    $m g$ of the true mass) at the initial position; the observer's initial errors are
+    ``estimate_scale`` times the offsets."""
     params = QuadrotorParams(**{n: s[f"plant.{n}"] for n in PARAM_NAMES})
     nominal = QuadrotorParams(**{n: s[f"nominal.{n}"] for n in PARAM_NAMES})
-    p, q = s["controller.position_pole"], s["controller.yaw_pole"]
-    gains = ControllerGains(
-        position=jnp.stack([p**4, 4 * p**3, 6 * p**2, 4 * p]), yaw=jnp.stack([q**2, 2 * q])
-    )
-    loop = ClosedLoop(
-        nominal=nominal,
-        controller=gains,
-        observer=HOSMObserver(
+    if gains is None:
+        position, yaw = _pole_gains(s["controller.position_pole"], s["controller.yaw_pole"])
+        controller = ControllerGains(position=position, yaw=yaw)
+        observer = HOSMObserver(
             lipschitz=s["loop.lipschitz"],
             filter_time_constant=s["loop.filter_time_constant"],
             discretization=statics["loop.discretization"],
-        ),
+        )
+    else:
+        g = {k: jnp.asarray(gains[k], jnp.float64) for k in LOOP_GAINS_KEYS}
+        controller = ControllerGains(position=g["lambda_position"], yaw=g["lambda_yaw"])
+        observer = HOSMObserver(
+            gamma=g["gamma"],
+            alpha=g["alpha"],
+            lipschitz=s["loop.lipschitz"],
+            filter_time_constant=g["filter_time_constant"],
+            discretization=statics["loop.discretization"],
+        )
+    loop = ClosedLoop(
+        nominal=nominal,
+        controller=controller,
+        observer=observer,
         reference=SmoothReference(),
         derivative_source=statics["loop.derivative_source"],
         inner_state=statics["loop.inner_state"],
@@ -227,7 +254,7 @@ def build_case(terms: tuple[str, ...], statics: dict, s: dict) -> tuple[ClosedLo
         disturbance=SumDisturbance(tuple(parts)),
         observer_offset=scale * s["initial.observer_offset"],
         yaw_offset=scale * s["initial.yaw_offset"],
-        noise_std=s["noise.std"],
+        noise_std=s["noise.std"] if "noise" in terms else None,
         key=s["sim_key"],
         turbulence=turbulence,
     )
@@ -281,12 +308,46 @@ def case_metrics(
     return acc.finalize(final.status, final.fail_time, config.dt), trace
 
 
+def _pole_gains(p, q):
+    """The controller gains of the poles $-p$ (4-fold) and $-q$ (2-fold), batched or not."""
+    p, q = jnp.asarray(p, jnp.float64), jnp.asarray(q, jnp.float64)
+    return (jnp.stack([p**4, 4 * p**3, 6 * p**2, 4 * p], axis=-1),
+            jnp.stack([q**2, 2 * q], axis=-1))  # fmt: skip
+
+
+def case_gains(inputs: dict, gains=None) -> dict[str, np.ndarray]:
+    """The loop gains (`LOOP_GAINS_KEYS`, one row per case) of sampled `inputs`: the study's
+    own (the paper's observer with ``loop.filter_time_constant``, the controller of the
+    ``controller.*_pole`` poles), or with `gains` (a `TunableGains`, a gains file's path or
+    record) these for every case (a record's own values are used as they are)."""
+    n = np.asarray(inputs["controller.position_pole"]).shape[0]
+    if gains is None:
+        paper = HOSMObserver()
+        position, yaw = _pole_gains(
+            inputs["controller.position_pole"], inputs["controller.yaw_pole"]
+        )
+        values = dict(gamma=paper.gamma, alpha=paper.alpha,
+                      filter_time_constant=inputs["loop.filter_time_constant"],
+                      lambda_position=position, lambda_yaw=yaw)  # fmt: skip
+    else:
+        if not (isinstance(gains, dict) and all(k in gains for k in LOOP_GAINS_KEYS)):
+            gains = gains_record(gains)
+        values = {k: gains[k] for k in LOOP_GAINS_KEYS}
+    shapes = {"gamma": (4,), "alpha": (2,), "filter_time_constant": (), "lambda_position": (4,),
+              "lambda_yaw": (2,)}  # fmt: skip
+    return {k: np.broadcast_to(np.asarray(v, np.float64), (n, *shapes[k])).copy()
+            for k, v in values.items()}  # fmt: skip
+
+
 @functools.lru_cache(maxsize=32)
 def _runner(terms: tuple, statics_items: tuple, n_devices: int):
+    """The jitted batch program of a compiled group; the loop gains are per-case inputs
+    (``gains.*``, `case_gains`), so tuned gains reuse the compiled program."""
     statics = dict(statics_items)
 
     def one(s):
-        loop, case = build_case(terms, statics, s)
+        gains = {k: s["gains." + k] for k in LOOP_GAINS_KEYS}
+        loop, case = build_case(terms, statics, s, gains)
         return case_metrics(loop, case, statics)
 
     fn = jax.vmap(one)
@@ -298,10 +359,18 @@ def _runner(terms: tuple, statics_items: tuple, n_devices: int):
 
 
 def run_cases(
-    study: Study, indices, chunk_size: int | None = None, n_devices: int = 1
+    study: Study,
+    indices,
+    chunk_size: int | None = None,
+    n_devices: int = 1,
+    *,
+    gains=None,
 ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray], np.ndarray]:
     """Sample and simulate the cases `indices` (one compiled group, at most `chunk_size`,
-    padded to it): returns the sampled inputs, the metrics and the tracking-error traces."""
+    padded to it): returns the sampled inputs, the metrics and the tracking-error traces.
+
+    `gains` (a `TunableGains`, a gains file's path or record, or None for the study's own)
+    replaces the observer's and the controller's gains of every case (`build_case`)."""
     idx = np.asarray(indices, dtype=np.int64)
     groups = idx // study.cases_per_group
     if np.unique(groups).size != 1:
@@ -311,9 +380,10 @@ def run_cases(
     size = -(-max(chunk_size, idx.size) // n_devices) * n_devices
     inputs = sample_inputs(study, idx)
     pad = size - idx.size
+    loop_gains = {"gains." + k: v for k, v in case_gains(inputs, gains).items()}
     feed = {
         k: np.concatenate([v, np.repeat(v[-1:], pad, axis=0)]) if pad else v
-        for k, v in inputs.items()
+        for k, v in {**inputs, **loop_gains}.items()
         if k != "grid_point"
     }
     items = tuple(sorted((k, static_value(v)) for k, v in statics.items()))
@@ -327,14 +397,22 @@ def run_cases(
 # --------------------------------------------------------------------------------------
 # Datasets
 # --------------------------------------------------------------------------------------
-def chunk_dataset(study: Study, indices, inputs, metrics) -> xr.Dataset:
-    """The labelled dataset of one chunk: sampled inputs, static values, metrics per case."""
+def chunk_dataset(study: Study, indices, inputs, metrics, *, gains: dict | None = None
+                  ) -> xr.Dataset:  # fmt: skip
+    """The labelled dataset of one chunk: sampled inputs, static values, metrics per case.
+
+    With a gains record `gains` (`gains_record`) the attributes ``gains`` (its values as
+    JSON), ``gains_source`` and ``gains_overrides`` say which gains the loop ran with, and
+    the study quantities they replace (`GAIN_QUANTITIES`) are left out of the inputs."""
     from . import __version__
 
     idx = np.asarray(indices, dtype=np.int64)
     statics = study.groups()[int(idx[0] // study.cases_per_group)]
+    skip = GAIN_QUANTITIES if gains is not None else ()
     data = {}
     for name in study.dynamic_names:
+        if name in skip:
+            continue
         q = BY_NAME[name]
         data[name] = xr.Variable(
             ("case", *q.dims), inputs[name], attrs={"units": q.units, "role": "input"}
@@ -358,22 +436,34 @@ def chunk_dataset(study: Study, indices, inputs, metrics) -> xr.Dataset:
         "n_cases": study.n_cases,
         "status_codes": json.dumps(dict(enumerate(STATUS_NAMES))),
         "grid_quantities": ",".join(study.static_grids + study.dynamic_grids),
-        "varying_inputs": ",".join(study.varying()),
+        "varying_inputs": ",".join(n for n in study.varying() if n not in skip),
     }
+    attrs.update(_gains_attrs(gains))
     ds = xr.Dataset(data, coords=coords, attrs=attrs)
     used = {d for v in ds.data_vars.values() for d in v.dims}
     return ds.drop_vars([c for c in COORDS if c not in used])
 
 
-def trace_dataset(study: Study, indices, trace) -> xr.Dataset:
-    """Tracking-error traces (at the metric decimation) of logged cases."""
+def _gains_attrs(gains: dict | None) -> dict:
+    if gains is None:
+        return {}
+    return {
+        "gains": json.dumps({k: v for k, v in gains.items() if k != "source"}),
+        "gains_source": str(gains.get("source") or ""),
+        "gains_overrides": ",".join(GAIN_QUANTITIES),
+    }
+
+
+def trace_dataset(study: Study, indices, trace, *, gains: dict | None = None) -> xr.Dataset:
+    """Tracking-error traces (at the metric decimation) of logged cases (`gains`: the gains
+    record of the run, named in the attributes as by `chunk_dataset`)."""
     statics = study.groups()[int(np.asarray(indices)[0] // study.cases_per_group)]
     cfg = group_config(statics)
     t = np.arange(cfg.n_logs) * cfg.dt * cfg.log_every
     return xr.Dataset(
         {"tracking_error": (("case", "trace_time", "output"), trace, {"units": "m, rad"})},
         coords={"case": np.asarray(indices, np.int64), "trace_time": t, "output": COORDS["output"]},
-        attrs={"study_name": study.name},
+        attrs={"study_name": study.name, **_gains_attrs(gains)},
     )
 
 
@@ -418,12 +508,45 @@ def _missing(start: int, stop: int, done: list[tuple[int, int]]) -> list[tuple[i
     return out
 
 
-def prepare_output(out: Path, study: Study, resume: bool, force: bool) -> bool:
-    """Check (and with `force`, clear) the output directory; True if already finished."""
+def read_gains_record(out: str | os.PathLike) -> dict | None:
+    """The gains record a study directory was started with (``OUT/gains.json``, a valid
+    gains file), or None for a study run with its own gains."""
+    path = Path(out) / GAINS_FILE
+    if not path.exists():
+        return None
+    return json.loads(path.read_text())
+
+
+def check_gains(out: Path, recorded: dict | None, gains: dict | None) -> None:
+    """ValueError unless the gains record `gains` is the one the study in `out` started
+    with (`recorded`; None on both sides: the study's own gains)."""
+    if recorded is None and gains is None:
+        return
+    if recorded is not None and gains is not None and same_gains(recorded, gains):
+        return
+
+    def name(d):
+        if d is None:
+            return "the study's own gains (no --gains)"
+        return f"the gains of {d.get('source') or '?'} ({describe_gains(d)})"
+
+    raise ValueError(
+        f"{out} holds a study run with different gains: it was started with {name(recorded)}, "
+        f"not {name(gains)}; resume with the same gains, or use another --out or --force"
+    )
+
+
+def prepare_output(
+    out: Path, study: Study, resume: bool, force: bool, gains: dict | None = None
+) -> bool:
+    """Check (and with `force`, clear) the output directory; True if already finished.
+
+    `gains` is the gains record of the run (None: the study's own); an existing study must
+    have been started with the same gains (``OUT/gains.json``), else ValueError."""
     cfg = out / "study.toml"
     results = out / "results.nc"
     if force:
-        for name in ("results.nc", "traces.nc", "study.toml"):
+        for name in ("results.nc", "traces.nc", "study.toml", GAINS_FILE):
             (out / name).unlink(missing_ok=True)
         shutil.rmtree(out / "chunks", ignore_errors=True)
     elif cfg.exists():
@@ -432,6 +555,7 @@ def prepare_output(out: Path, study: Study, resume: bool, force: bool) -> bool:
                 f"{out} holds a different study (study.toml differs); use another --out or "
                 "--force to discard it"
             )
+        check_gains(out, read_gains_record(out), gains)
         if results.exists():
             if resume:
                 return True
@@ -444,6 +568,14 @@ def prepare_output(out: Path, study: Study, resume: bool, force: bool) -> bool:
         raise ValueError(f"{out} holds results without study.toml; use --force to overwrite")
     (out / "chunks").mkdir(parents=True, exist_ok=True)
     if not cfg.exists():
+        # the gains record first: a process that sees study.toml also sees its gains
+        gpath = out / GAINS_FILE
+        if gains is None:
+            gpath.unlink(missing_ok=True)
+        else:
+            tmp = gpath.with_name(GAINS_FILE + ".partial")
+            tmp.write_text(json.dumps(gains, indent=2))
+            os.replace(tmp, gpath)
         tmp = cfg.with_name("study.toml.partial")
         tmp.write_text(study.text)
         os.replace(tmp, cfg)
@@ -460,14 +592,30 @@ def run_study(
     n_devices: int | None = None,
     progress: bool = False,
     wait_timeout: float = 24 * 3600.0,
+    gains=None,
 ) -> xr.Dataset | None:
     """Run (or resume) a study into the directory `out`; returns the merged dataset (on
     process 0; None on the other processes of a multi-host run).
 
     Chunks of `chunk_size` cases are sharded over `n_devices` local devices (default all);
-    under `jax.distributed`, chunk $c$ of the plan goes to process $c \\bmod N$."""
+    under `jax.distributed`, chunk $c$ of the plan goes to process $c \\bmod N$.
+
+    `gains` (a gains file written by `hosmjax tune` / `save_gains`, a `TunableGains` or its
+    dict; None: the study's own) sets the observer's $\\gamma$, $\\alpha$ and filter time
+    constant and the controller's gains of every case, in place of the study's
+    `GAIN_QUANTITIES` (which must then not vary). The record is kept as ``OUT/gains.json``
+    and in the dataset's attributes (``gains``, ``gains_source``); resuming a study with
+    other gains than it started with raises ValueError."""
     if not isinstance(study, Study):
         study = load_study(study)
+    record = gains_record(gains)
+    if record is not None:
+        varying = [n for n in GAIN_QUANTITIES if n in study.varying()]
+        if varying:
+            raise ValueError(
+                f"the gains file sets the observer and controller gains of every case; the "
+                f"study varies {', '.join(varying)}: fix them or drop the gains file"
+            )
     if chunk_size < 1:
         raise ValueError(f"chunk_size must be >= 1; got {chunk_size}")
     out = Path(out)
@@ -476,12 +624,16 @@ def run_study(
         raise ValueError(f"n_devices must lie in [1, {jax.local_device_count()}]")
     pid, nproc = jax.process_index(), jax.process_count()
     if pid == 0:
-        finished = prepare_output(out, study, resume, force)
+        finished = prepare_output(out, study, resume, force, record)
     else:
         _wait_for(lambda: (out / "study.toml").exists(), wait_timeout)
+        check_gains(out, read_gains_record(out), record)
         finished = (out / "results.nc").exists()
     if finished:
         return read_results(out) if pid == 0 else None
+    # the recorded values (the same as `record` up to the last bit): every chunk of a study,
+    # resumed or not, runs with the same numbers
+    record = read_gains_record(out)
     chunk_dir = out / "chunks"
     done = _done_ranges(chunk_dir)
     plan = plan_chunks(study, chunk_size)
@@ -491,12 +643,12 @@ def run_study(
     bar = _progress(progress and pid == 0, sum(b - a for a, b in mine), n_done_mine)
     for a, b in todo:
         idx = np.arange(a, b)
-        inputs, metrics, trace = run_cases(study, idx, chunk_size, n_devices)
+        inputs, metrics, trace = run_cases(study, idx, chunk_size, n_devices, gains=record)
         if a < study.log_cases:
             k = min(b, study.log_cases) - a
-            tds = trace_dataset(study, idx[:k], trace[:k])
+            tds = trace_dataset(study, idx[:k], trace[:k], gains=record)
             write_dataset(tds, chunk_dir / f"traces_{a:08d}_{b:08d}.nc")
-        cds = chunk_dataset(study, idx, inputs, metrics)
+        cds = chunk_dataset(study, idx, inputs, metrics, gains=record)
         write_dataset(cds, chunk_dir / f"cases_{a:08d}_{b:08d}.nc")
         if bar is not None:
             bar.update(b - a)
@@ -623,11 +775,15 @@ def report(
 
 
 __all__ = [
+    "GAIN_QUANTITIES",
     "build_case",
+    "case_gains",
     "case_metrics",
+    "check_gains",
     "chunk_dataset",
     "merge_chunks",
     "plan_chunks",
+    "read_gains_record",
     "read_results",
     "read_traces",
     "report",

@@ -20,15 +20,16 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
-from ._model import QuadrotorParams, euler_rate_matrix_inverse
+from ._fastmath import cos, sincos
+from ._model import QuadrotorParams
 
 
 def _angles(acc_xy, psi, zeta, m, max_sine):
     """Angles of (24) and their arcsin arguments (clipped to `max_sine` for the angles)."""
-    sp, cp = jnp.sin(psi), jnp.cos(psi)
+    sp, cp = sincos(psi)
     s_phi = -m * (acc_xy[0] * sp - acc_xy[1] * cp) / zeta
     phi = jnp.arcsin(jnp.clip(s_phi, -max_sine, max_sine))
-    s_theta = -m * (acc_xy[0] * cp + acc_xy[1] * sp) / (zeta * jnp.cos(phi))
+    s_theta = -m * (acc_xy[0] * cp + acc_xy[1] * sp) / (zeta * cos(phi))
     theta = jnp.arcsin(jnp.clip(s_theta, -max_sine, max_sine))
     return jnp.stack([theta, phi]), jnp.stack([s_theta, s_phi])
 
@@ -59,8 +60,16 @@ def reconstruct_state(
         (jerk, psi_dot, xi),
     )
     theta, phi = angles[0], angles[1]
-    rates = euler_rate_matrix_inverse(theta, phi) @ jnp.stack(
-        [psi_dot, angle_rates[0], angle_rates[1]]
+    # (p, q, r) = M^{-1} (psi', theta', phi'), written out (see `euler_rate_matrix_inverse`)
+    st, ct = sincos(theta)
+    sp, cp = sincos(phi)
+    theta_dot, phi_dot = angle_rates[0], angle_rates[1]
+    rates = jnp.stack(
+        [
+            phi_dot - st * psi_dot,
+            cp * theta_dot + sp * ct * psi_dot,
+            -sp * theta_dot + cp * ct * psi_dot,
+        ]
     )
     ok = (jnp.max(jnp.abs(sines)) < max_sine) & (zeta != 0.0) & jnp.all(jnp.isfinite(sines))
     x_hat = jnp.concatenate(

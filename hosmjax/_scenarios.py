@@ -93,7 +93,7 @@ def paper_case(
     *,
     reading: str = PAPER_DEFAULTS["reading"],
     params: QuadrotorParams | None = None,
-    noise_std=0.0,
+    noise_std=None,
     seed: int = 0,
 ) -> Case:
     """The plant side of scenario `name`: true parameters (paper's by default), the displaced
@@ -141,7 +141,7 @@ def run_scenarios(
     *,
     loop: ClosedLoop | None = None,
     config: SimulationConfig | None = None,
-    noise_std=0.0,
+    noise_std=None,
     seed: int = 0,
 ):
     """Simulate several paper scenarios, given as `(name, reading)` pairs, as one vmapped batch.

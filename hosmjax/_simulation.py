@@ -29,6 +29,7 @@ from jaxtyping import Array, Float, Int
 
 from ._controller import ControllerGains, inner_loop, outer_loop
 from ._disturbances import AbstractDisturbance, NoDisturbance
+from ._fastmath import cos
 from ._lie import RELATIVE_DEGREE, decoupling_terms, flow_derivatives, quadrotor_lie_derivatives
 from ._model import (
     QuadrotorParams,
@@ -212,7 +213,9 @@ class Case(eqx.Module):
     - `observer_offset`: initial estimation error of the position observers (3, 4), rows
       $x, y, z$, columns position..jerk; `yaw_offset` (2,) likewise for $(\psi, \psi')$.
     - `noise_std`: standard deviation of the measurement noise on $(x_0, y_0, z_0, \psi)$
-      [m, m, m, rad], $\ge 0$.
+      [m, m, m, rad], $\ge 0$; `None` (the default) for noise-free measurements with no
+      random stream drawn at all (a threefry draw per step costs about 0.3 us per case).
+      Cases stacked into one batch must agree on `None` or not.
     - `turbulence`: optional Dryden turbulence (`DrydenTurbulence`); its gust velocity
       $(u_g, v_g, w_g)$ is taken along the inertial $(x, y, z)$ axes, held over each control
       period and passed to the disturbance as `wind` (so it acts through `AerodynamicDrag`).
@@ -228,8 +231,11 @@ class Case(eqx.Module):
     yaw_offset: Float[Array, "2"] = eqx.field(
         default=0.0, converter=lambda v: jnp.broadcast_to(jnp.asarray(v, jnp.float64), (2,))
     )
-    noise_std: Float[Array, "4"] = eqx.field(
-        default=0.0, converter=lambda v: jnp.broadcast_to(jnp.asarray(v, jnp.float64), (4,))
+    noise_std: Float[Array, "4"] | None = eqx.field(
+        default=None,
+        converter=lambda v: (
+            None if v is None else jnp.broadcast_to(jnp.asarray(v, jnp.float64), (4,))
+        ),
     )
     key: Array = eqx.field(default=None)
     turbulence: DrydenTurbulence | None = None
@@ -245,7 +251,8 @@ class Case(eqx.Module):
     def __check_init__(self):
         if self.x0.shape[-1:] != (14,):
             raise ValueError(f"Case.x0 must have 14 entries; got shape {self.x0.shape}")
-        check_range("Case.noise_std", self.noise_std, low=0.0, low_inclusive=True)
+        if self.noise_std is not None:
+            check_range("Case.noise_std", self.noise_std, low=0.0, low_inclusive=True)
 
 
 class SimulationConfig(eqx.Module):
@@ -372,6 +379,8 @@ def _stream_key(case: Case, stream: int, k):
 
 
 def _measure(case: Case, x, k):
+    if case.noise_std is None:
+        return output(x)
     noise = case.noise_std * jax.random.normal(_stream_key(case, 0, k), (4,))
     return output(x) + noise
 
@@ -429,8 +438,8 @@ def control_step(
     ok = (
         rec_ok
         & (jnp.abs(x_in[12]) > loop.zeta_min)
-        & (jnp.cos(x_in[4]) > loop.cos_min)
-        & (jnp.cos(x_in[5]) > loop.cos_min)
+        & (cos(x_in[4]) > loop.cos_min)
+        & (cos(x_in[5]) > loop.cos_min)
         & jnp.all(jnp.isfinite(delta))
         & jnp.all(jnp.isfinite(b))
     )

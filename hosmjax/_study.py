@@ -492,6 +492,10 @@ def parse_study(text: str) -> Study:
         else:
             specs[q.name] = Fixed(_fixed_value(q, defaults.get(q.name, q.default), q.name))
 
+    noise = specs["noise.std"]
+    if not (isinstance(noise, Fixed) and np.all(np.asarray(noise.value) == 0.0)):
+        terms = terms + ("noise",)  # a noise stream only where some case is noisy
+
     study = Study(
         text=text,
         name=st.get("name", "study"),

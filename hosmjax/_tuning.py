@@ -177,13 +177,75 @@ def save_gains(gains: TunableGains, path: str | Path) -> Path:
     return path
 
 
+GAINS_KEYS = ("gamma", "alpha", "filter_time_constant", "position_poles", "yaw_poles")
+"""The keys a gains file must hold (`TunableGains.to_dict` also writes the lambdas)."""
+LOOP_GAINS_KEYS = ("gamma", "alpha", "filter_time_constant", "lambda_position", "lambda_yaw")
+"""The values a closed loop takes from a gains record (`build_case(..., gains=...)`)."""
+
+
 def load_gains(path: str | Path) -> TunableGains:
-    """Read gains written by `save_gains`."""
-    d = json.loads(Path(path).read_text())
-    missing = {"gamma", "alpha", "filter_time_constant", "position_poles", "yaw_poles"} - set(d)
+    """Read gains written by `save_gains` (ValueError naming the file if it cannot be read,
+    is not JSON or lacks a key)."""
+    try:
+        d = json.loads(Path(path).read_text())
+    except OSError as exc:
+        raise ValueError(f"cannot read the gains file {path}: {exc.strerror or exc}") from None
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"gains file {path} is not valid JSON: {exc}") from None
+    if not isinstance(d, dict):
+        raise ValueError(f"gains file {path} must hold a JSON object")
+    missing = set(GAINS_KEYS) - set(d)
     if missing:
         raise ValueError(f"gains file {path} lacks the keys {sorted(missing)}")
     return TunableGains.from_dict(d)
+
+
+def resolve_gains(gains) -> tuple[TunableGains | None, str | None]:
+    """Gains given as None, a `TunableGains`, a dict (`TunableGains.to_dict`) or the path of
+    a gains file (`save_gains`, `hosmjax tune`); returns them and where they came from (the
+    path as given, or a description)."""
+    if gains is None:
+        return None, None
+    if isinstance(gains, TunableGains):
+        return gains, "TunableGains object"
+    if isinstance(gains, dict):
+        missing = set(GAINS_KEYS) - set(gains)
+        if missing:
+            raise ValueError(f"gains dict lacks the keys {sorted(missing)}")
+        return TunableGains.from_dict(gains), "dict"
+    return load_gains(gains), str(gains)
+
+
+def gains_record(gains, source: str | None = None) -> dict | None:
+    """The plain record of `gains` (anything `resolve_gains` takes): `to_dict()` plus
+    ``"source"``. It is a valid gains file itself (`load_gains` ignores ``source``)."""
+    g, src = resolve_gains(gains)
+    if g is None:
+        return None
+    return {**g.to_dict(), "source": src if source is None else source}
+
+
+def same_gains(a: dict, b: dict, rtol: float = 1e-12) -> bool:
+    """Whether two gains records hold the same gains (to `rtol`: a record read back and
+    re-exported may differ in the last bit through the log coordinates)."""
+    for k in GAINS_KEYS:
+        x, y = np.asarray(a[k], np.float64), np.asarray(b[k], np.float64)
+        if x.shape != y.shape or not np.allclose(x, y, rtol=rtol, atol=0.0):
+            return False
+    return True
+
+
+def describe_gains(d: dict) -> str:
+    """One line naming the gains of a record: gamma, alpha, filter constant, poles."""
+
+    def vec(v):
+        return "(" + ", ".join(f"{x:.6g}" for x in np.ravel(np.asarray(v, np.float64))) + ")"
+
+    return (
+        f"gamma = {vec(d['gamma'])}, alpha = {vec(d['alpha'])}, filter time constant "
+        f"{float(d['filter_time_constant']):.6g} s, position poles {vec(d['position_poles'])}, "
+        f"yaw poles {vec(d['yaw_poles'])}"
+    )
 
 
 def tune_mask(

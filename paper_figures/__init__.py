@@ -1,6 +1,6 @@
 """Reproduce every figure of the paper's section V in batch, and check its claims in numbers.
 
-``python -m paper_figures --out DIR [--quick] [--redraw]`` writes to DIR:
+``python -m paper_figures --out DIR [--quick] [--redraw] [--gains FILE]`` writes to DIR:
 
 - ``figNN.png``, ``figNN.pdf`` (NN = 03..13) and ``figNN.nc``, the dataset each figure is
   drawn from (``--redraw`` redraws every figure from these without simulating);
@@ -9,6 +9,11 @@
   computed from ``data/`` by `paper_figures._claims.compute_claims` (also printed).
 
 Without ``--quick`` it also refreshes ``paper_figures/figures/figNN.png`` (README copies).
+
+``--gains FILE`` (a gains file written by ``hosmjax tune``) runs every loop with those tuned
+observer and controller gains instead of the paper's: the datasets record them (attributes
+``gains``, ``gains_source``), each figure is labelled with them, and ``claims.md`` (and
+``FIGURES.md``) say so under the title. ``--redraw`` takes the gains from the datasets.
 """
 
 from __future__ import annotations
@@ -33,11 +38,24 @@ def build_parser() -> argparse.ArgumentParser:
                    help="redraw the figures and the claims from the datasets in --out")  # fmt: skip
     p.add_argument("--no-readme-copies", action="store_true",
                    help="do not refresh paper_figures/figures/")  # fmt: skip
+    p.add_argument("--gains", default=None,
+                   help="gains JSON written by `hosmjax tune` (default: the paper's gains)")
     return p
 
 
+def _label_gains(fig, gains) -> None:
+    """Mark a figure drawn with tuned gains (bottom left corner: the gains file's name)."""
+    if gains is not None:
+        name = Path(gains.get("source") or "?").name
+        fig.text(0.003, 0.003, f"tuned gains: {name}", ha="left", va="bottom", fontsize=5,
+                 color="0.35")  # fmt: skip
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.redraw and args.gains:
+        parser.error("--redraw takes the gains from the saved datasets; drop --gains")
     t_start = time.perf_counter()
 
     def log(msg):
@@ -47,7 +65,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from ._claims import claims_markdown, compute_claims
     from ._draw import DRAW, figure_dataset
-    from ._simulate import BATCHES, FULL, QUICK, simulate_all
+    from ._simulate import BATCHES, FULL, QUICK, batch_gains, simulate_all
 
     out = Path(args.out)
     data = out / "data"
@@ -60,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
         settings = QUICK if args.quick else FULL
         quick = settings.quick
         log(f"simulating {len(BATCHES)} batches ({'quick' if quick else 'full'} settings)")
-        batches = simulate_all(settings, log=log)
+        batches = simulate_all(settings, log=log, gains=args.gains)
         for b, ds in batches.items():
             ds.attrs["quick"] = int(quick)
             hj.write_dataset(ds, data / f"{b}.nc")
@@ -71,11 +89,13 @@ def main(argv: list[str] | None = None) -> int:
             hj.write_dataset(fig_data[n], out / f"{n}.nc")
         log(f"wrote the {len(FIGURES)} figure datasets figNN.nc")
 
+    gains = batch_gains(batches["main"])
     copies = not (quick or args.no_readme_copies)
     if copies:
         README_DIR.mkdir(parents=True, exist_ok=True)
     for n in FIGURES:
         fig = DRAW[n](fig_data[n])
+        _label_gains(fig, gains)
         fig.savefig(out / f"{n}.png", dpi=150)
         fig.savefig(out / f"{n}.pdf")
         if copies:
@@ -86,14 +106,14 @@ def main(argv: list[str] | None = None) -> int:
     log(f"drew {len(FIGURES)} figures (PNG, PDF){' and the README copies' if copies else ''}")
 
     rows = compute_claims(batches)
-    text = claims_markdown(rows)
+    text = claims_markdown(rows, gains)
     (out / "claims.md").write_text(text)
     log("claims report:")
     print(text.split("<!-- claims-json")[0], flush=True)
     if copies:
         from ._readme import write_figures_md
 
-        write_figures_md(rows, README_DIR.parent / "FIGURES.md")
+        write_figures_md(rows, README_DIR.parent / "FIGURES.md", gains)
         log("wrote paper_figures/FIGURES.md")
     log(f"done: total {time.perf_counter() - t_start:.1f} s")
     return 0

@@ -9,7 +9,7 @@ import json
 import numpy as np
 
 SWITCH_TIMES = (10.0, 20.0, 40.0)
-ALPHA = 1.1  # observer bound a4 = a6
+ALPHA = 1.1  # observer bound a4 = a6 of the paper's gains (tuned gains: their alpha_4)
 # Estimation-error tolerances per (output, order): about 5-10x the explicit-Euler floor at
 # dt = 1e-3 (a lag of ~dt/2 times the next derivative: ~1e-4 for orders 1-2, ~2e-3 for the
 # third derivative, ~1.4e-3 for the yaw rate).
@@ -58,6 +58,7 @@ def compute_claims(datasets: dict) -> list[dict]:
     t_first = min(SWITCH_TIMES[0], T)
     t_tr = min(5.0, 0.5 * T)  # end of the initial transient
     cases = list(m.case.values)
+    alpha = _position_alpha(m)
     rows = []
 
     # 1. estimation errors vanish in finite time ------------------------------------------
@@ -146,7 +147,7 @@ def compute_claims(datasets: dict) -> list[dict]:
             win = (t >= ts) & (t < ts + 5.0)
             if win.sum() == 0:
                 continue
-            fr[f"{ts:g} s"] = float((np.abs(ld[ci, win, :3]).max(axis=1) > ALPHA).mean())
+            fr[f"{ts:g} s"] = float((np.abs(ld[ci, win, :3]).max(axis=1) > alpha).mean())
         if not fr:
             continue
         worst = max(fr.values())
@@ -154,7 +155,7 @@ def compute_claims(datasets: dict) -> list[dict]:
             dict(
                 claim="estimated disturbances follow the computed ones (premise |xi| < alpha)",
                 test=f"{case}: fraction of the 5 s after each switch with max_k |xi_d,k| > "
-                f"alpha = {ALPHA}",
+                f"alpha = {alpha:g}",
                 number=", ".join(f"{k}: {v:.3f}" for k, v in fr.items()),
                 values=fr,
                 rule="holds if 0 everywhere, partly if < 0.5, otherwise does not hold",
@@ -236,10 +237,35 @@ def compute_claims(datasets: dict) -> list[dict]:
     return rows
 
 
-def claims_markdown(rows: list[dict]) -> str:
-    """The claims table in Markdown, with the rows' numbers embedded as JSON at the end."""
+def _position_alpha(m) -> float:
+    """The observer bound alpha_4 of the position channels the batch ran with."""
+    if m.attrs.get("gains"):
+        return float(json.loads(m.attrs["gains"])["alpha"][0])
+    return ALPHA
+
+
+def gains_note(gains: dict | None) -> str:
+    """A sentence saying which gains the figures and the claims were computed with
+    (`gains`: a record with ``source``, as `paper_figures._simulate.batch_gains` returns)."""
+    if gains is None:
+        return ("Gains: the paper's (gamma = (3, 2.5, 1.5, 1.5), alpha = (1.1, 1.1), "
+                "closed-loop poles at -5).")  # fmt: skip
+    from hosmjax._tuning import describe_gains
+
+    return (
+        f"**Tuned gains, not the paper's**: every loop (and the finite-difference baseline's "
+        f"controller) ran with the gains of `{gains.get('source') or '?'}`: "
+        f"{describe_gains(gains)}."
+    )
+
+
+def claims_markdown(rows: list[dict], gains: dict | None = None) -> str:
+    """The claims table in Markdown, with the rows' numbers embedded as JSON at the end;
+    `gains` (a gains record, None for the paper's) is named under the title."""
     lines = [
         "# The paper's claims, checked in numbers",
+        "",
+        gains_note(gains),
         "",
         "| claim | test | number | rule | verdict |",
         "|---|---|---|---|---|",

@@ -30,10 +30,14 @@ def _open_choices() -> str:
     return "\n".join(lines)
 
 
-def write_figures_md(rows: list[dict], path: Path) -> Path:
+def write_figures_md(rows: list[dict], path: Path, gains: dict | None = None) -> Path:
+    """Write the section; `gains` (a gains record, None for the paper's) is named first."""
+    from ._claims import gains_note
+
     md = [
         "## The paper's figures (section V)",
         "",
+        *([gains_note(gains), ""] if gains is not None else []),
         "Reproduced with `make figures` (`python -m paper_figures --out paper_figures/out`): "
         "the simulations run as four vmapped batches (the HOSM loop on scenarios (a), (b), (c) "
         "in the literal reading, (b), (c) in the delayed reading and (a), (b), (c) with "

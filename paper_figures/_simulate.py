@@ -11,11 +11,17 @@
    the derivative source and no disturbance compensation: the plain baseline the
    chattering claim is judged against (the library's finite-difference loop would otherwise
    still subtract the HOSM observer's filtered injections).
+
+With ``gains`` (a gains file written by ``hosmjax tune``, a `hosmjax.TunableGains` or its
+dict) every loop runs with those observer and controller gains instead of the paper's (the
+baseline keeps its finite differences but takes the tuned controller gains); each batch
+records them in its attributes ``gains`` (JSON) and ``gains_source``.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import time
 
 import hosmjax as hj
@@ -88,8 +94,34 @@ def _batch(loop, cases, config, label, extra_attrs, log):
     return ds
 
 
-def simulate_all(settings: Settings, log=print) -> dict:
-    """Run the four batches; returns ``{"main": ds, "hosm_fullrate": ds, "fd_fullrate": ds}``."""
+def gains_attrs(gains, source: str | None = None) -> dict:
+    """The dataset attributes naming `gains` (anything `simulate_all` takes; {} for None)
+    and where they came from (`source`, default: as `hosmjax._tuning.resolve_gains` says)."""
+    from hosmjax._tuning import gains_record
+
+    record = gains_record(gains, source)
+    if record is None:
+        return {}
+    source = record.pop("source")
+    return {"gains": json.dumps(record), "gains_source": source}
+
+
+def batch_gains(ds) -> dict | None:
+    """The gains record a batch was simulated with (with ``source``), None for the paper's."""
+    if not ds.attrs.get("gains"):
+        return None
+    return {**json.loads(ds.attrs["gains"]), "source": ds.attrs.get("gains_source", "")}
+
+
+def simulate_all(settings: Settings, log=print, *, gains=None) -> dict:
+    """Run the four batches; returns ``{"main": ds, "hosm_fullrate": ds, "fd_fullrate": ds}``.
+
+    `gains`: None (the paper's) or tuned gains (a gains file's path, a `TunableGains` or its
+    dict), applied to every loop."""
+    from hosmjax._tuning import resolve_gains
+
+    tuned, source = resolve_gains(gains)
+    extra = gains_attrs(tuned, source)
     main_cfg = hj.paper_config(
         duration=settings.duration, dt=settings.dt, log_every=settings.log_every
     )
@@ -97,11 +129,14 @@ def simulate_all(settings: Settings, log=print) -> dict:
     hosm = hj.paper_loop()
     nocomp = hj.paper_loop(compensate_disturbance=False)
     fd = hj.paper_loop(derivative_source="finite_difference", compensate_disturbance=False)
+    if tuned is not None:
+        hosm, nocomp, fd = (tuned.apply(lp) for lp in (hosm, nocomp, fd))
+        log(f"  tuned gains from {extra['gains_source']}")
     out = {}
-    out["main"] = _batch(hosm, MAIN_CASES, main_cfg, "main", {}, log)
-    out["hosm_fullrate"] = _batch(hosm, FULLRATE_CASES, full_cfg, "hosm_fullrate", {}, log)
+    out["main"] = _batch(hosm, MAIN_CASES, main_cfg, "main", extra, log)
+    out["hosm_fullrate"] = _batch(hosm, FULLRATE_CASES, full_cfg, "hosm_fullrate", extra, log)
     out["hosm_nocomp_fullrate"] = _batch(
-        nocomp, FULLRATE_CASES, full_cfg, "hosm_nocomp_fullrate", {}, log
+        nocomp, FULLRATE_CASES, full_cfg, "hosm_nocomp_fullrate", extra, log
     )
-    out["fd_fullrate"] = _batch(fd, FULLRATE_CASES, full_cfg, "fd_fullrate", {}, log)
+    out["fd_fullrate"] = _batch(fd, FULLRATE_CASES, full_cfg, "fd_fullrate", extra, log)
     return out

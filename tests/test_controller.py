@@ -54,3 +54,25 @@ def test_inner_loop_inverts_and_is_nan_free_when_flagged():
     singular = jnp.zeros((4, 4))
     u_bad = hj.inner_loop(b, singular, v, jnp.asarray(False))
     assert np.all(np.isfinite(u_bad))
+
+
+def test_block_solve_matches_lapack():
+    """`solve_decoupling` (block elimination, adjugate) against `np.linalg.solve`: on random
+    well-conditioned 4x4 systems and on the quadrotor's Delta at random states."""
+    solve_decoupling = hj.solve_decoupling
+
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        a = rng.standard_normal((4, 4)) + 3 * np.eye(4)
+        r = rng.standard_normal(4)
+        want = np.linalg.solve(a, r)
+        got = np.asarray(solve_decoupling(jnp.asarray(a), jnp.asarray(r)))
+        assert np.max(np.abs(got - want)) <= 1e-12 * np.linalg.cond(a) * np.max(np.abs(want))
+    params = hj.QuadrotorParams(Ix=1.0, Iy=1.5, Iz=2.0)
+    for _ in range(20):
+        x = np.asarray(hj.hover_state(params)) + np.r_[0.3 * rng.standard_normal(12), 0, 0]
+        _, delta = hj.lie_terms(jnp.asarray(x), params)
+        r = rng.standard_normal(4)
+        want = np.linalg.solve(np.asarray(delta), r)
+        got = np.asarray(solve_decoupling(delta, jnp.asarray(r)))
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-14)

@@ -1,7 +1,9 @@
 """Monte Carlo engine: on-the-fly metrics against a full logged trajectory, failure isolation,
 reproducibility across chunk sizes / device counts / a SIGKILL + resume / two processes."""
 
+import json
 import os
+import shutil
 import socket
 import subprocess
 import sys
@@ -15,6 +17,7 @@ import xarray as xr
 
 import hosmjax as hj
 from hosmjax._cli import main
+from hosmjax._metrics import summary_table
 from hosmjax._montecarlo import build_case, read_results, report, run_cases, run_study
 from hosmjax._study import parse_study
 
@@ -51,6 +54,9 @@ std = 1e-4
 estimate_scale = {grid = [1.0, 300.0]}
 """
 CHUNK = 2
+# tuned gains, all different from the paper's (and from the study's defaults)
+TUNED = dict(gamma=(4.0, 3.0, 2.0, 1.8), alpha=(1.3, 1.2), filter_time_constant=0.03,
+             position_poles=(-4.0, -4.5, -5.5, -6.0), yaw_poles=(-4.0, -6.0))  # fmt: skip
 
 
 @pytest.fixture(scope="module")
@@ -63,6 +69,15 @@ def reference(tmp_path_factory, study):
     out = tmp_path_factory.mktemp("mc") / "ref"
     ds = run_study(study, out, chunk_size=CHUNK)
     return out, ds
+
+
+@pytest.fixture(scope="module")
+def tuned_run(tmp_path_factory, study):
+    """The study run with a gains file (`run_study(..., gains=PATH)`)."""
+    d = tmp_path_factory.mktemp("mc_gains")
+    path = hj.save_gains(hj.TunableGains.from_values(**TUNED), d / "tuned.json")
+    ds = run_study(study, d / "run", chunk_size=CHUNK, gains=path)
+    return path, d / "run", ds
 
 
 def _env(tmp, devices=1):
@@ -115,14 +130,21 @@ def test_failing_case_does_not_change_other_cases(reference, study):
 def test_metrics_match_a_full_logged_trajectory(reference, study):
     """Independent computation: `simulate` with log_every=1, metrics by numpy."""
     _, ds = reference
+    _check_against_trajectory(ds, study, [0, 4])  # an ok case and a failing one
+
+
+def _check_against_trajectory(ds, study, idx, gains=None):
+    """The metrics of the cases `idx` of `ds` against a direct `simulate_batch` of the same
+    cases (logged at every step, metrics by numpy); with `gains` (`TunableGains`) the
+    study's loops get them by `TunableGains.apply`."""
     statics = study.groups()[0]
-    idx = [0, 4]  # an ok case and a failing one
     inputs = hj.sample_inputs(study, idx)
     pairs = [
         build_case(study.terms, statics, {k: jnp.asarray(v[i]) for k, v in inputs.items()})
         for i in range(len(idx))
     ]
-    loops = hj.stack_cases([p[0] for p in pairs])
+    loops = [p[0] if gains is None else gains.apply(p[0]) for p in pairs]
+    loops = hj.stack_cases(loops)
     cases = hj.stack_cases([p[1] for p in pairs])
     cfg = hj.SimulationConfig(dt=0.01, duration=2.0, log_every=1)
     res = hj.simulate_batch(loops, cases, cfg, batch_loop=True)
@@ -166,6 +188,64 @@ def test_metrics_match_a_full_logged_trajectory(reference, study):
             over = np.where(alive & (np.abs(e[:, :3]).max(1) > 0.05))[0]
             expect = t[over[-1]] + 0.01 if over.size else 0.0
             np.testing.assert_allclose(float(m.settling_time), expect, rtol=1e-12)
+
+
+def test_study_with_gains_file_runs_with_those_gains(tuned_run, reference, study):
+    path, out, ds = tuned_run
+    _, ref = reference
+    gains = hj.load_gains(path)
+    # the record: the file's gains in the attributes, in OUT/gains.json (a gains file)
+    assert json.loads(ds.attrs["gains"]) == gains.to_dict()
+    assert ds.attrs["gains_source"] == str(path)
+    assert hj.load_gains(out / "gains.json").to_dict() == gains.to_dict()
+    assert json.loads(hj.read_traces(out).attrs["gains"]) == gains.to_dict()
+    assert "gains: tuned, from " + str(path) in summary_table(ds)
+    # the study quantities the gains replace are not reported as inputs
+    for name in ("controller.position_pole", "controller.yaw_pole", "loop.filter_time_constant"):
+        assert name in ref and name not in ds
+    # same cases (inputs, failures), other numbers than with the study's own gains
+    np.testing.assert_array_equal(ds["plant.m"].values, ref["plant.m"].values)
+    ok = ref.status.values == hj.STATUS_OK
+    assert np.array_equal(ds.status.values == hj.STATUS_OK, ok)
+    rel = np.abs(ds.tracking_rms.values[ok] / ref.tracking_rms.values[ok] - 1.0)
+    assert rel.min() > 1e-3, rel
+    # and the numbers of a direct simulation with `TunableGains.apply`
+    _check_against_trajectory(ds, study, [0, 4], gains=gains)
+
+
+def test_resume_refuses_other_gains(tuned_run, reference, study, tmp_path, capsys):
+    path, out, ds = tuned_run
+    other = hj.save_gains(hj.TunableGains.paper(), tmp_path / "paper.json")
+    # a finished study: resumed as is with its gains, refused with others or none
+    xr.testing.assert_identical(run_study(study, out, resume=True, gains=path), ds)
+    with pytest.raises(ValueError, match="different gains.*tuned.json.*not the gains of"):
+        run_study(study, out, chunk_size=CHUNK, resume=True, gains=other)
+    with pytest.raises(ValueError, match="different gains.*not the study's own gains"):
+        run_study(study, out, chunk_size=CHUNK, resume=True)
+    with pytest.raises(ValueError, match="different gains: it was started with the study's own"):
+        run_study(study, reference[0], chunk_size=CHUNK, resume=True, gains=path)
+    # a partial one: the last chunk is missing
+    part = tmp_path / "part"
+    shutil.copytree(out, part)
+    for name in ("results.nc", "traces.nc", "chunks/cases_00000004_00000006.nc"):
+        (part / name).unlink()
+    (tmp_path / "study.toml").write_text(STUDY)
+    args = ["montecarlo", str(tmp_path / "study.toml"), "--out", str(part), "--resume",
+            "--chunk-size", str(CHUNK), "--no-progress", "--no-plots"]  # fmt: skip
+    assert main([*args, "--gains", str(other)]) == 2
+    err = capsys.readouterr().err
+    assert "different gains" in err and str(path) in err and str(other) in err
+    with pytest.raises(ValueError, match="different gains"):
+        run_study(study, part, chunk_size=CHUNK, resume=True)
+    assert not (part / "chunks" / "cases_00000004_00000006.nc").exists()
+    # the same gains (here the study's own record of them) finish it: the same results
+    resumed = run_study(study, part, chunk_size=CHUNK, resume=True, gains=part / "gains.json")
+    xr.testing.assert_identical(resumed, ds)
+    # gains fix the controller's poles and the filter constant: a study must not vary them
+    sweep = parse_study(STUDY + "\n[controller]\nposition_pole = {grid = [4.0, 5.0]}\n")
+    with pytest.raises(ValueError, match="varies controller.position_pole"):
+        run_study(sweep, tmp_path / "sweep", gains=path)
+    assert not (tmp_path / "sweep").exists()
 
 
 KILLER = """

@@ -8,7 +8,7 @@ import pytest
 import hosmjax as hj
 import paper_figures
 from paper_figures import FIGURES
-from paper_figures._claims import compute_claims, parse_claims_json
+from paper_figures._claims import _position_alpha, compute_claims, parse_claims_json
 from paper_figures._simulate import BATCHES
 
 
@@ -61,3 +61,36 @@ def test_redraw_from_saved_datasets(quick_out):
     assert paper_figures.main(["--out", str(quick_out), "--redraw"]) == 0
     assert all((quick_out / f"{n}.png").is_file() for n in FIGURES)
     assert (quick_out / "claims.md").read_text() == before
+
+
+def test_quick_figures_with_tuned_gains(tmp_path):
+    """`hosmjax figures --quick --gains FILE`: every loop runs with the file's gains, the
+    datasets, the figures and the claims report say so (after the default run above the
+    simulations reuse its compiled programs)."""
+    import json
+
+    from hosmjax._cli import main as cli_main
+
+    tuned = hj.TunableGains.from_values(gamma=(4.0, 3.0, 2.0, 1.8), alpha=(1.3, 1.2),
+                                        filter_time_constant=0.03,
+                                        position_poles=(-4.0, -4.5, -5.5, -6.0),
+                                        yaw_poles=(-4.0, -6.0))  # fmt: skip
+    path = hj.save_gains(tuned, tmp_path / "tuned.json")
+    out = tmp_path / "figs"
+    assert cli_main(["figures", "--quick", "--out", str(out), "--gains", str(path)]) == 0
+    record = tuned.to_dict()
+    for b in BATCHES:
+        ds = hj.read_dataset(out / "data" / f"{b}.nc")
+        assert json.loads(ds.attrs["gains"]) == record and ds.attrs["gains_source"] == str(path)
+        loop = json.loads(ds.attrs["loop"])  # the loop that was simulated
+        assert loop["observer"]["gamma"] == record["gamma"]
+        assert loop["observer"]["alpha"] == record["alpha"]
+        assert loop["controller"]["position"] == record["lambda_position"]
+    assert all((out / f"{n}.png").is_file() for n in FIGURES)
+    text = (out / "claims.md").read_text()
+    assert "Tuned gains, not the paper's" in text and str(path) in text
+    assert "gamma = (4, 3, 2, 1.8), alpha = (1.3, 1.2)" in text
+    # the premise |xi| < alpha (a row of the full run) is judged with the tuned bound
+    assert _position_alpha(hj.read_dataset(out / "data" / "main.nc")) == pytest.approx(1.3)
+    with pytest.raises(SystemExit):  # --redraw takes the gains from the datasets
+        paper_figures.main(["--out", str(out), "--redraw", "--gains", str(path)])

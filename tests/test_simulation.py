@@ -84,9 +84,7 @@ def _perturbed_cases(n, seed=0, singular=None):
         )
         case = hj.paper_case("c", params=params)
         if i == singular:
-            case = hj.Case(
-                params=params, x0=case.x0.at[12].set(0.0), disturbance=case.disturbance
-            )
+            case = hj.Case(params=params, x0=case.x0.at[12].set(0.0), disturbance=case.disturbance)
         cases.append(case)
     return hj.stack_cases(cases)
 
@@ -167,3 +165,17 @@ def test_bad_loop_options_name_the_field():
         hj.ClosedLoop(tilt_limit=2.0)
     with pytest.raises(ValueError, match="Case.noise_std"):
         hj.Case(noise_std=-0.1)
+
+
+def test_no_noise_stream_equals_zero_noise():
+    """`Case(noise_std=None)` draws no random numbers and gives exactly the run with zero noise
+    (and a nonzero noise changes it)."""
+    cfg = hj.SimulationConfig(dt=1e-3, duration=0.05, log_every=10)
+    loop = hj.paper_loop()
+    runs = {
+        label: hj.simulate_batch(loop, hj.stack_cases([hj.paper_case("b", noise_std=s)]), cfg)
+        for label, s in (("none", None), ("zero", 0.0), ("noisy", 1e-4))
+    }
+    x = {k: np.asarray(r.trajectory.state) for k, r in runs.items()}
+    np.testing.assert_array_equal(x["none"], x["zero"])
+    assert np.max(np.abs(x["noisy"] - x["none"])) > 0

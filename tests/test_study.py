@@ -149,3 +149,11 @@ def test_ready_made_sweeps_are_valid(path):
     else:
         st = load_study(path)
     assert st.n_cases >= 1
+
+
+def test_noise_stream_only_when_a_case_is_noisy():
+    assert "noise" not in parse_study(BASE).terms
+    noisy = parse_study(BASE + '\n[noise]\nstd = {dist = "uniform", low = 0.0, high = 1e-3}\n')
+    assert noisy.terms[-1] == "noise"
+    fixed = parse_study(BASE + "\n[noise]\nstd = [1e-4, 1e-4, 1e-4, 0.0]\n")
+    assert "noise" in fixed.terms

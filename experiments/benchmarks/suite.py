@@ -1,0 +1,298 @@
+"""The benchmark suite behind `hosmjax bench`: prints a table per section and writes JSON.
+
+Sections (each measured in this process, float64):
+
+1. `loop`: case-steps per second of the full closed loop (observer in the loop, and the
+   true-state loop) for N cases, the batch split over every local device (shard_map);
+   compile time (first call minus a warm call) and XLA's peak memory estimate of the
+   compiled program.
+2. `stages`: the per-stage breakdown of one step, each stage in isolation
+   (`bench_stages.py`).
+3. `lie`: the AD Lie terms against a closed form of the same terms (the sympy derivation of
+   `tests/symbolic_quadrotor.py`, `bench_lie.py`).
+4. `tuning`: forward and gradient cost of the tuning objective (smoothed loop, reverse
+   mode with checkpointed segments) on a small batch.
+5. `numpy`: the NumPy implementation of the same loop batched over cases
+   (`numpy_loop.py`), the yardstick.
+
+On a CPU-only machine the host is split into one XLA device per core (set before JAX
+starts; `hosmjax bench` does it). Where JAX sees a GPU the loop section runs there too.
+
+    .venv/bin/python experiments/benchmarks/suite.py --out experiments/benchmarks/results/suite.json
+    .venv/bin/python experiments/benchmarks/suite.py --quick     # small sizes, a smoke run
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+if "jax" not in sys.modules and "--xla_force_host_platform_device_count" not in os.environ.get(
+    "XLA_FLAGS", ""
+):
+    os.environ["XLA_FLAGS"] = (
+        os.environ.get("XLA_FLAGS", "")
+        + f" --xla_force_host_platform_device_count={os.cpu_count() or 1}"
+    ).strip()
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import platform  # noqa: E402
+import statistics  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import equinox as eqx  # noqa: E402
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+from jax.sharding import Mesh, PartitionSpec  # noqa: E402
+
+import hosmjax as hj  # noqa: E402
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+sys.path.insert(0, str(HERE.parents[1]))
+
+
+# --------------------------------------------------------------------------------------
+# 1. The loop
+# --------------------------------------------------------------------------------------
+def batch_cases(n: int, seed: int = 0) -> hj.Case:
+    """N cases of scenario (b) with perturbed mass (+-10%) and inertias (+-20%), built as one
+    batched `Case` (no Python loop over cases)."""
+    rng = np.random.default_rng(seed)
+    one = hj.paper_case("b")
+    batched = jax.tree_util.tree_map(
+        lambda a: jnp.broadcast_to(a, (n,) + jnp.shape(a)) if eqx.is_array(a) else a, one
+    )
+    nominal = hj.QuadrotorParams()
+    m = nominal.m * (1 + 0.1 * rng.uniform(-1, 1, n))
+    inertia = [float(nominal.Ix) * (1 + 0.2 * rng.uniform(-1, 1, n)) for _ in range(3)]
+    params = hj.QuadrotorParams(
+        m=m, Ix=inertia[0], Iy=inertia[1], Iz=inertia[2], d=np.full(n, float(nominal.d)),
+        g=np.full(n, float(nominal.g)), C=np.full(n, float(nominal.C)),
+    )  # fmt: skip
+    x0 = jax.vmap(
+        lambda p: hj.hover_state(p, position=(0.2, -0.2, 0.1), psi=0.1)
+    )(params)  # fmt: skip
+    batched = eqx.tree_at(lambda c: (c.params, c.x0), batched, (params, x0))
+    return batched
+
+
+def _sharded_simulate(loop, config, n_devices: int, devices=None):
+    def run(cases):
+        return jax.vmap(lambda c: hj.simulate(loop, c, config).final.x)(cases)
+
+    if n_devices > 1:
+        mesh = Mesh(np.array((devices or jax.local_devices())[:n_devices]), ("case",))
+        spec = PartitionSpec("case")
+        run = jax.shard_map(run, mesh=mesh, in_specs=(spec,), out_specs=spec, check_vma=False)
+    return jax.jit(run)
+
+
+def bench_loop(sizes, duration, repeats, devices=None, label="cpu"):
+    devices = devices or jax.local_devices()
+    config = hj.SimulationConfig(dt=1e-3, duration=duration, log_every=int(round(duration / 1e-3)))
+    loops = {
+        "observer": hj.paper_loop(),
+        "true-state": hj.paper_loop(derivative_source="true", inner_state="true"),
+    }
+    rows = []
+    for name, loop in loops.items():
+        for n in sizes:
+            nd = max(d for d in range(1, len(devices) + 1) if n % d == 0)
+            cases = batch_cases(n)
+            if label != "cpu":
+                cases = jax.device_put(cases, devices[0])
+            fn = _sharded_simulate(loop, config, nd, devices)
+            t0 = time.perf_counter()
+            compiled = fn.lower(cases).compile()
+            compile_s = time.perf_counter() - t0
+            mem = compiled.memory_analysis()
+            peak = (
+                None
+                if mem is None
+                else int(
+                    mem.temp_size_in_bytes + mem.argument_size_in_bytes + mem.output_size_in_bytes
+                )
+            )
+            jax.block_until_ready(compiled(cases))
+            times = []
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                jax.block_until_ready(compiled(cases))
+                times.append(time.perf_counter() - t0)
+            med = statistics.median(times)
+            rate = n * config.n_steps / med
+            rows.append(dict(
+                device=label, loop=name, n_cases=n, n_devices=nd, n_steps=config.n_steps,
+                median_s=med, times_s=times, compile_s=compile_s, peak_bytes=peak,
+                case_steps_per_s=rate, ns_per_case_step=1e9 / rate,
+            ))  # fmt: skip
+            print(
+                f"  {label:4s} {name:10s} N={n:6d} ({nd} dev)  {rate / 1e6:7.3f} M case-steps/s"
+                f"  {1e9 / rate:8.0f} ns/case-step  compile {compile_s:5.1f} s"
+                f"  peak {(peak or 0) / 2**20:8.1f} MiB",
+                flush=True,
+            )
+    return rows
+
+
+# --------------------------------------------------------------------------------------
+# 2-5. Stages, Lie terms, tuning objective, NumPy yardstick
+# --------------------------------------------------------------------------------------
+def bench_stage_breakdown(n, steps, repeats):
+    import bench_stages
+
+    rows = []
+    for name, fn, c0 in bench_stages.stages(n):
+        med, comp = bench_stages._timed(fn, c0, steps, repeats)
+        ns = 1e9 * med / (n * steps)
+        rows.append(dict(stage=name, ns_per_case_step=ns, compile_s=comp, n=n, steps=steps))
+        print(f"  {name:32s} {ns:9.1f} ns/case-step", flush=True)
+    return rows
+
+
+def bench_lie_terms(n, repeats):
+    import bench_lie
+
+    params = hj.QuadrotorParams(Ix=1.1, Iy=1.3, Iz=1.7)
+    xs = bench_lie.random_states(n=n)
+    closed = bench_lie.symbolic_terms()
+    rows = {}
+    for name, fn in (("ad", hj.lie_terms), ("closed form", closed)):
+        rows[name] = bench_lie.measure(fn=fn, xs=xs, params=params, repeats=repeats, min_time=0.2)
+    ratio = rows["ad"]["ns_per_case"] / rows["closed form"]["ns_per_case"]
+    err = bench_lie.check_agreement(ad=hj.lie_terms, closed=closed, xs=xs[:64], params=params)
+    for name, r in rows.items():
+        print(f"  {name:12s} {r['ns_per_case']:8.1f} ns/state", flush=True)
+    print(f"  AD / closed form = {ratio:.2f} (max relative difference {err:.1e})", flush=True)
+    return dict(rows=rows, ratio=ratio, max_relative_difference=err, n=n)
+
+
+def bench_tuning(n_cases, duration, repeats, modes=("forward",)):
+    """Forward (exact loop) and gradient (smoothed loop, both modes) cost of the tuning
+    objective on `n_cases` cases over `duration` seconds."""
+    config = hj.SimulationConfig(dt=1e-3, duration=duration, log_every=10)
+    cases = batch_cases(n_cases)
+    gains = hj.TunableGains.paper()
+    params, frozen = eqx.partition(gains, hj.tune_mask())
+    steps = n_cases * config.n_steps
+    out = {}
+    for mode in modes:
+        tuner = hj.Tuner(
+            base=hj.paper_loop(), config=config, weights=hj.ObjectiveWeights(), mode=mode,
+            segment=max(1, config.n_steps // 4),
+        )  # fmt: skip
+        calls = {
+            "exact objective": eqx.filter_jit(lambda g, c, t=tuner: t.exact_loss(g, c)),
+            "value_and_grad": eqx.filter_jit(
+                lambda p_, c, t=tuner: t.value_and_grad(p_, frozen, c)
+            ),
+        }
+        row = {}
+        for what, fn in calls.items():
+            arg = gains if what == "exact objective" else params
+            if what == "exact objective" and mode != modes[0]:
+                continue  # the same exact loop whatever the gradient mode
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(arg, cases))
+            first = time.perf_counter() - t0
+            times = []
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                jax.block_until_ready(fn(arg, cases))
+                times.append(time.perf_counter() - t0)
+            med = statistics.median(times)
+            row[what] = dict(median_s=med, first_call_s=first, ns_per_case_step=1e9 * med / steps)
+            print(f"  {mode:8s} {what:16s} {1e9 * med / steps:9.0f} ns/case-step "
+                  f"(first call {first:5.1f} s)", flush=True)  # fmt: skip
+        out[mode] = row
+    return dict(n_cases=n_cases, duration=duration, modes=out)
+
+
+def bench_numpy(sizes, steps, repeats):
+    import numpy_loop
+
+    numpy_loop.keep_freed_memory()
+    rows = numpy_loop.time_loop(
+        sizes=sizes, n_steps=steps, repeats=repeats, solvers=("lapack", "structured")
+    )
+    return rows
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--sizes", type=int, nargs="+", default=[1, 64, 1024, 4096, 16384])
+    p.add_argument("--duration", type=float, default=0.2, help="simulated seconds (dt = 1e-3)")
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--sections", nargs="+", default=["loop", "stages", "lie", "tuning", "numpy"],
+                   choices=["loop", "stages", "lie", "tuning", "numpy"])  # fmt: skip
+    p.add_argument(
+        "--tuning-modes", nargs="+", default=["forward"], choices=["forward", "reverse"],
+        help="gradient modes of the tuning section (reverse mode compiles for minutes)",
+    )  # fmt: skip
+    p.add_argument("--quick", action="store_true", help="small sizes and horizons (smoke run)")
+    p.add_argument("--out", default="experiments/benchmarks/results/suite.json")
+    a = p.parse_args(argv)
+    if a.quick:
+        a.sizes, a.duration, a.repeats = [1, 64], 0.05, 1
+    meta = dict(
+        jax=jax.__version__, backend=jax.default_backend(), cpu_count=os.cpu_count(),
+        devices=[str(d) for d in jax.devices()], machine=platform.machine(),
+        processor=platform.processor(), hosmjax=hj.__version__,
+        load_average=os.getloadavg() if hasattr(os, "getloadavg") else None,
+        started=time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+    )  # fmt: skip
+    results = dict(meta=meta)
+    n_stage = 256 if a.quick else min(4096, max(a.sizes))
+    if "loop" in a.sections:
+        print("loop (full closed loop, float64):", flush=True)
+        results["loop"] = bench_loop(a.sizes, a.duration, a.repeats)
+        gpus = (
+            [d for d in jax.devices() if d.platform == "gpu"]
+            if jax.default_backend() != "cpu"
+            else []
+        )
+        if gpus:
+            results["loop_gpu"] = bench_loop(a.sizes, a.duration, a.repeats, gpus, label="gpu")
+    if "stages" in a.sections:
+        print(f"stages (N = {n_stage}, one device):", flush=True)
+        results["stages"] = bench_stage_breakdown(n_stage, 10 if a.quick else 50, a.repeats)
+    if "lie" in a.sections:
+        print("Lie terms b, Delta:", flush=True)
+        results["lie"] = bench_lie_terms(256 if a.quick else 4096, a.repeats)
+    if "tuning" in a.sections:
+        print("tuning objective:", flush=True)
+        results["tuning"] = bench_tuning(
+            4 if a.quick else 64, 0.04 if a.quick else 0.4, a.repeats, tuple(a.tuning_modes)
+        )
+    if "numpy" in a.sections:
+        print("NumPy yardstick (same loop, batched over cases):", flush=True)
+        results["numpy"] = bench_numpy([64] if a.quick else [1024, 4096],
+                                       20 if a.quick else 200, a.repeats)  # fmt: skip
+    if "loop" in a.sections and "numpy" in a.sections:
+        big = [r for r in results["loop"] if r["loop"] == "observer"]
+        best_jax = max(big, key=lambda r: r["n_cases"])
+        ref = [
+            r
+            for r in results["numpy"]
+            if r["n_cases"] == max(x["n_cases"] for x in results["numpy"])
+        ]
+        best_np = max(ref, key=lambda r: r["case_steps_per_s"])
+        ratio = best_jax["case_steps_per_s"] / best_np["case_steps_per_s"]
+        results["speedup_vs_numpy"] = dict(
+            jax_n=best_jax["n_cases"], numpy_n=best_np["n_cases"], ratio=ratio
+        )
+        print(f"observer loop, N={best_jax['n_cases']}: {ratio:.2f}x the NumPy yardstick "
+              f"(N={best_np['n_cases']})", flush=True)  # fmt: skip
+    out = Path(a.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(results, indent=2, default=str))
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
