@@ -32,7 +32,7 @@ def main(argv=None) -> int:
     p.add_argument("--out", required=True)
     p.add_argument("--cases", type=int, default=256)
     p.add_argument("--duration", type=float, default=20.0)
-    p.add_argument("--segments", type=int, nargs="+", default=[200, 1000])
+    p.add_argument("--segments", type=int, nargs="+", default=[100])
     p.add_argument("--run", action="store_true", help="also evaluate the gradient once")
     a = p.parse_args(argv)
     text = re.sub(r"(?m)^cases = \d+", f"cases = {a.cases}", STUDY.read_text(), count=1)
@@ -58,6 +58,9 @@ def main(argv=None) -> int:
             argument_bytes=int(mem.argument_size_in_bytes),
             output_bytes=int(mem.output_size_in_bytes),
         )  # fmt: skip
+        estimate = (row["temp_bytes"] + row["argument_bytes"] + row["output_bytes"]) / 2**20
+        print(f"segment {segment:5d}: XLA peak estimate {estimate:9.1f} MiB, compile "
+              f"{compile_s:6.1f} s", flush=True)  # fmt: skip
         if a.run:
             t0 = time.perf_counter()
             value, _ = jax.block_until_ready(compiled(params, cases))
@@ -65,11 +68,9 @@ def main(argv=None) -> int:
             row["value"] = float(value)
             row["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
         rows.append(row)
-        total = (row["temp_bytes"] + row["argument_bytes"] + row["output_bytes"]) / 2**20
-        print(f"segment {segment:5d}: XLA peak estimate {total:9.1f} MiB "
-              f"(temporaries {row['temp_bytes'] / 2**20:9.1f} MiB), compile {compile_s:6.1f} s"
-              + (f", run {row['run_s']:6.1f} s, process peak RSS {row['peak_rss_mib']:8.1f} MiB"
-                 if a.run else ""), flush=True)  # fmt: skip
+        if a.run:
+            print(f"segment {segment:5d}: run {row['run_s']:6.1f} s, process peak RSS "
+                  f"{row['peak_rss_mib']:8.1f} MiB (compilation included)", flush=True)  # fmt: skip
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(rows, indent=2))

@@ -138,7 +138,12 @@ def _cmd_bench(args) -> int:
         env["XLA_FLAGS"] = (
             env.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={n}"
         ).strip()
-    cmd = [sys.executable, str(suite), "--out", args.out, *args.suite_args]
+    cmd = [sys.executable, str(suite), "--out", args.out]
+    for flag in ("sizes", "sections", "duration", "repeats", "tuning_modes"):
+        value = getattr(args, flag)
+        if value is not None:
+            values = value if isinstance(value, list) else [value]
+            cmd += ["--" + flag.replace("_", "-"), *map(str, values)]
     if args.quick:
         cmd.append("--quick")
     return subprocess.run(cmd, env=env, check=False).returncode
@@ -206,9 +211,14 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--out", default="experiments/benchmarks/results/suite.json")
     b.add_argument("--quick", action="store_true", help="small sizes (smoke run)")
     b.add_argument("--devices", type=int, default=None, help="host devices (default: cores)")
+    b.add_argument("--sizes", type=int, nargs="+", default=None, help="batch sizes N")
     b.add_argument(
-        "suite_args", nargs=argparse.REMAINDER, help="passed to the suite (e.g. --sizes 4096)"
-    )
+        "--sections", nargs="+", default=None,
+        choices=("loop", "stages", "lie", "tuning", "numpy"), help="default: all",
+    )  # fmt: skip
+    b.add_argument("--duration", type=float, default=None, help="simulated seconds per run")
+    b.add_argument("--repeats", type=int, default=None)
+    b.add_argument("--tuning-modes", nargs="+", default=None, choices=("forward", "reverse"))
     b.set_defaults(func=_cmd_bench)
 
     r = sub.add_parser("report", help="summarise a Monte Carlo study directory")
