@@ -63,11 +63,11 @@ def main(argv=None) -> int:
     study = hj.parse_study((a.study_dir / "study.toml").read_text())
     idx = np.arange(min(a.cases, ds.case.size))
     ref = ds.sel(case=idx)
-    x0 = float(study.specs["initial.x0"].value)
     text = (a.study_dir / "study.toml").read_text()
-    text += f"\n[initial]\nx0 = {x0 + a.delta!r}\n" if "[initial]" not in text else ""
-    if "[initial]" in (a.study_dir / "study.toml").read_text():
+    if "[initial]" in text:
         raise SystemExit("study.toml has its own [initial] table: shift it by hand")
+    x0 = float(study.specs["initial.x0"].value)
+    text += f"\n[initial]\nx0 = {x0 + a.delta!r}\n"
     shifted = hj.parse_study(text)
     _, metrics, _ = hj.run_cases(
         shifted, idx, chunk_size=len(idx), n_devices=len(jax.local_devices())

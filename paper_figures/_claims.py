@@ -259,6 +259,15 @@ def gains_note(gains: dict | None) -> str:
     )
 
 
+def claims_table(rows: list[dict]) -> list[str]:
+    """The Markdown lines of the claims table (header and one row per claim)."""
+    lines = ["| claim | test | number | rule | verdict |", "|---|---|---|---|---|"]
+    for r in rows:
+        cells = [r["claim"], r["test"], r["number"], r["rule"], f"**{r['verdict']}**"]
+        lines.append("| " + " | ".join(c.replace("|", "/") for c in cells) + " |")
+    return lines
+
+
 def claims_markdown(rows: list[dict], gains: dict | None = None) -> str:
     """The claims table in Markdown, with the rows' numbers embedded as JSON at the end;
     `gains` (a gains record, None for the paper's) is named under the title."""
@@ -267,12 +276,8 @@ def claims_markdown(rows: list[dict], gains: dict | None = None) -> str:
         "",
         gains_note(gains),
         "",
-        "| claim | test | number | rule | verdict |",
-        "|---|---|---|---|---|",
+        *claims_table(rows),
     ]
-    for r in rows:
-        cells = [r["claim"], r["test"], r["number"], r["rule"], f"**{r['verdict']}**"]
-        lines.append("| " + " | ".join(c.replace("|", "/") for c in cells) + " |")
     lines += [
         "",
         "Computed by `paper_figures._claims.compute_claims` from the datasets in `data/`.",

@@ -32,7 +32,7 @@ def _open_choices() -> str:
 
 def write_figures_md(rows: list[dict], path: Path, gains: dict | None = None) -> Path:
     """Write the section; `gains` (a gains record, None for the paper's) is named first."""
-    from ._claims import gains_note
+    from ._claims import claims_table, gains_note
 
     md = [
         "## The paper's figures (section V)",
@@ -72,12 +72,8 @@ def write_figures_md(rows: list[dict], path: Path, gains: dict | None = None) ->
         "Each verdict follows from the number by the rule in its row "
         "(`paper_figures/_claims.py`; the report of a run is `paper_figures/out/claims.md`).",
         "",
-        "| claim | test | number | rule | verdict |",
-        "|---|---|---|---|---|",
+        *claims_table(rows),
+        "",
     ]
-    for r in rows:
-        cells = [r["claim"], r["test"], r["number"], r["rule"], f"**{r['verdict']}**"]
-        md.append("| " + " | ".join(c.replace("|", "/") for c in cells) + " |")
-    md.append("")
     path.write_text("\n".join(md))
     return path

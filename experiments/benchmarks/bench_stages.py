@@ -160,6 +160,19 @@ def stages(n: int):
     ]
 
 
+def measure(n: int, steps: int, repeats: int, only=None) -> list[dict]:
+    """Time every stage (or those whose name contains one of `only`); prints a line each."""
+    rows = []
+    for name, fn, c0 in stages(n):
+        if only and not any(s in name for s in only):
+            continue
+        med, comp = _timed(fn, c0, steps, repeats)
+        ns = 1e9 * med / (n * steps)
+        rows.append(dict(stage=name, ns_per_case_step=ns, compile_s=comp, n=n, steps=steps))
+        print(f"  {name:32s} {ns:9.1f} ns/case-step   (compile+first {comp:5.1f} s)", flush=True)
+    return rows
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--n", type=int, default=4096)
@@ -168,14 +181,7 @@ def main(argv=None):
     p.add_argument("--only", nargs="*", default=None)
     p.add_argument("--out", type=Path, default=None)
     a = p.parse_args(argv)
-    rows = []
-    for name, fn, c0 in stages(a.n):
-        if a.only and not any(s in name for s in a.only):
-            continue
-        med, comp = _timed(fn, c0, a.steps, a.repeats)
-        ns = 1e9 * med / (a.n * a.steps)
-        rows.append(dict(stage=name, ns_per_case_step=ns, compile_s=comp, n=a.n, steps=a.steps))
-        print(f"{name:32s} {ns:9.1f} ns/case-step   (compile+first {comp:5.1f} s)", flush=True)
+    rows = measure(a.n, a.steps, a.repeats, a.only)
     if a.out:
         a.out.parent.mkdir(parents=True, exist_ok=True)
         a.out.write_text(json.dumps(rows, indent=2))

@@ -175,9 +175,9 @@ class Cases:
         return self.x0.shape[1]
 
 
-def _draw_params(n_cases: int, seed: int) -> np.ndarray:
-    """(N, 4) perturbed $(m, I_x, I_y, I_z)$, drawn as `bench_loop._cases` draws them (per
-    case, in this order): $m = 2 (1 \\pm 0.1)$, $I = 1.2416 (1 \\pm 0.2)$."""
+def draw_params(n_cases: int, seed: int) -> np.ndarray:
+    """(N, 4) perturbed $(m, I_x, I_y, I_z)$, drawn per case in this order:
+    $m = 2 (1 \\pm 0.1)$, $I = 1.2416 (1 \\pm 0.2)$ (uniform)."""
     u = np.random.default_rng(seed).uniform(-1.0, 1.0, size=(n_cases, 4))
     prm = np.empty_like(u)
     prm[:, 0] = 2.0 * (1 + 0.1 * u[:, 0])
@@ -187,9 +187,9 @@ def _draw_params(n_cases: int, seed: int) -> np.ndarray:
 
 
 def paper_cases(n_cases: int, seed: int = 0, scenario: str = "b") -> Cases:
-    """The NumPy cases of `bench_loop._cases` (for `seed=0`): `hj.paper_case(scenario,
-    params=...)` with perturbed mass and inertias, $d = 0.1$, $g = 9.81$."""
-    prm = _draw_params(n_cases, seed)
+    """The NumPy cases of `hosmjax_cases`: `hj.paper_case(scenario, params=...)` with the
+    perturbed mass and inertias of `draw_params`, $d = 0.1$, $g = 9.81$."""
+    prm = draw_params(n_cases, seed)
     m, ix, iy, iz = (np.ascontiguousarray(prm[:, j]) for j in range(4))
     d = np.full(n_cases, 0.1)
     g = np.full(n_cases, 9.81)
@@ -219,18 +219,27 @@ def paper_cases(n_cases: int, seed: int = 0, scenario: str = "b") -> Cases:
 
 
 def hosmjax_cases(n_cases: int, seed: int = 0, scenario: str = "b"):
-    """The matching batched `hj.Case` (`bench_loop._cases(n_cases)` for `seed=0`)."""
+    """The matching batched `hj.Case`: `hj.paper_case(scenario)` with the parameters of
+    `draw_params`, built as one batch (no Python loop over the cases)."""
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+
     import hosmjax as hj
 
-    prm = _draw_params(n_cases, seed)
-    cases = [
-        hj.paper_case(
-            scenario,
-            params=hj.QuadrotorParams(m=float(a), Ix=float(b), Iy=float(c), Iz=float(e)),
-        )
-        for a, b, c, e in prm
-    ]
-    return hj.stack_cases(cases)
+    prm = draw_params(n_cases, seed)
+    one = hj.paper_case(scenario)
+    batched = jax.tree_util.tree_map(
+        lambda a: jnp.broadcast_to(a, (n_cases,) + jnp.shape(a)) if eqx.is_array(a) else a, one
+    )
+    full = lambda v: np.full(n_cases, float(v))  # noqa: E731
+    params = hj.QuadrotorParams(
+        m=prm[:, 0], Ix=prm[:, 1], Iy=prm[:, 2], Iz=prm[:, 3],
+        d=full(one.params.d), g=full(one.params.g), C=full(one.params.C),
+    )  # fmt: skip
+    position, psi = hj.PAPER_DEFAULTS["initial_position"], hj.PAPER_DEFAULTS["initial_yaw"]
+    x0 = jax.vmap(lambda p: hj.hover_state(p, position=position, psi=psi))(params)
+    return eqx.tree_at(lambda c: (c.params, c.x0), batched, (params, x0))
 
 
 def cases_from_hosmjax(cases) -> Cases:
@@ -557,7 +566,7 @@ def simulate_numpy(
     n_cases: int, n_steps: int, dt: float = 1e-3, seed: int = 0, solver: str = "lapack"
 ) -> dict:
     """`run_loop` of the paper's design on `paper_cases(n_cases, seed)` (scenario (b), the
-    cases of `bench_loop._cases`); the dict also holds the wall time `wall_s` of the loop."""
+    cases of `hosmjax_cases`); the dict also holds the wall time `wall_s` of the loop."""
     design, cases = LoopDesign(), paper_cases(n_cases, seed)
     t0 = time.perf_counter()
     out = run_loop(design, cases, n_steps, dt, solver)

@@ -44,7 +44,6 @@ from pathlib import Path  # noqa: E402
 
 import equinox as eqx  # noqa: E402
 import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from jax.sharding import Mesh, PartitionSpec  # noqa: E402
 
@@ -59,25 +58,11 @@ sys.path.insert(0, str(HERE.parents[1]))
 # 1. The loop
 # --------------------------------------------------------------------------------------
 def batch_cases(n: int, seed: int = 0) -> hj.Case:
-    """N cases of scenario (b) with perturbed mass (+-10%) and inertias (+-20%), built as one
-    batched `Case` (no Python loop over cases)."""
-    rng = np.random.default_rng(seed)
-    one = hj.paper_case("b")
-    batched = jax.tree_util.tree_map(
-        lambda a: jnp.broadcast_to(a, (n,) + jnp.shape(a)) if eqx.is_array(a) else a, one
-    )
-    nominal = hj.QuadrotorParams()
-    m = nominal.m * (1 + 0.1 * rng.uniform(-1, 1, n))
-    inertia = [float(nominal.Ix) * (1 + 0.2 * rng.uniform(-1, 1, n)) for _ in range(3)]
-    params = hj.QuadrotorParams(
-        m=m, Ix=inertia[0], Iy=inertia[1], Iz=inertia[2], d=np.full(n, float(nominal.d)),
-        g=np.full(n, float(nominal.g)), C=np.full(n, float(nominal.C)),
-    )  # fmt: skip
-    x0 = jax.vmap(
-        lambda p: hj.hover_state(p, position=(0.2, -0.2, 0.1), psi=0.1)
-    )(params)  # fmt: skip
-    batched = eqx.tree_at(lambda c: (c.params, c.x0), batched, (params, x0))
-    return batched
+    """N cases of scenario (b) with perturbed mass (+-10 %) and inertias (+-20 %): the cases
+    the NumPy yardstick simulates too (`numpy_loop.hosmjax_cases`)."""
+    import numpy_loop
+
+    return numpy_loop.hosmjax_cases(n, seed)
 
 
 def _sharded_simulate(loop, config, n_devices: int, devices=None):
@@ -145,13 +130,7 @@ def bench_loop(sizes, duration, repeats, devices=None, label="cpu"):
 def bench_stage_breakdown(n, steps, repeats):
     import bench_stages
 
-    rows = []
-    for name, fn, c0 in bench_stages.stages(n):
-        med, comp = bench_stages._timed(fn, c0, steps, repeats)
-        ns = 1e9 * med / (n * steps)
-        rows.append(dict(stage=name, ns_per_case_step=ns, compile_s=comp, n=n, steps=steps))
-        print(f"  {name:32s} {ns:9.1f} ns/case-step", flush=True)
-    return rows
+    return bench_stages.measure(n, steps, repeats)
 
 
 def bench_lie_terms(n, repeats):
