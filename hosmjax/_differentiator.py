@@ -76,8 +76,8 @@ asymptotic accuracy is $|z_i - f^{(i)}| = O(L^{i/(n+1)}\varepsilon^{(n-i+1)/(n+1
 Numerics
 --------
 $\lfloor x \rceil^p$ is evaluated as $\operatorname{sign}(x)\,|x|^p$ with one power
-(``sqrt`` for $p = 1/2$, ``cbrt`` for $p = 2/3$, two ``sqrt`` for $p = 3/4$, ``pow``
-otherwise). Its derivative $p|x|^{p-1}$ is infinite at $x = 0$ for $p < 1$; a
+(``sqrt`` for $p = 1/2$, a vectorizable ``cbrt`` for $p = 2/3$, two ``sqrt`` for
+$p = 3/4$, ``pow`` otherwise). Its derivative $p|x|^{p-1}$ is infinite at $x = 0$ for $p < 1$; a
 safe-``where`` (the power is taken of $1$ where $x = 0$) makes the derivative used by JAX at
 exactly $x = 0$ equal to $0$ (and the value $0$), so that values and gradients (e.g. w.r.t.
 the gains) never become NaN. Everything is otherwise plain JAX:
@@ -91,6 +91,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
+
+from ._fastmath import cbrt
 
 __all__ = ["LevantDifferentiator", "differentiate", "standard_gains"]
 
@@ -171,7 +173,7 @@ def _spow(x: Array, num: int, den: int, smoothing: float = 0.0) -> Array:
     if num == 1 and den == 2:
         r = jnp.sqrt(safe)
     elif num == 2 and den == 3:
-        c = jnp.cbrt(safe)
+        c = cbrt(safe)
         r = c * c
     elif num == 3 and den == 4:
         q = jnp.sqrt(jnp.sqrt(safe))
@@ -272,7 +274,7 @@ class LevantDifferentiator(eqx.Module):
         exps = jnp.asarray([1.0 / (n + 1 - i) for i in range(n + 1)], dtype=self.gains.dtype)
         return self.gains * self.lipschitz**exps
 
-    def _injections(self, coeffs: Array, z: Array, sample: Array) -> Array:
+    def _injection_list(self, coeffs: Array, z: Array, sample: Array) -> list[Array]:
         n = self.order
         eps = self.smoothing
         w = coeffs[0] * _spow(sample - z[0], n, n + 1, eps)
@@ -280,18 +282,29 @@ class LevantDifferentiator(eqx.Module):
         for i in range(1, n + 1):
             w = coeffs[i] * _spow(w, n - i, n - i + 1, eps)
             ws.append(w)
-        return jnp.stack(ws)
+        return ws
+
+    def _injections(self, coeffs: Array, z: Array, sample: Array) -> Array:
+        return jnp.stack(self._injection_list(coeffs, z, sample))
 
     def _advance(self, coeffs, flow, z, sample, dt, u) -> tuple[Array, Array]:
+        # Componentwise, stacked once at the end: under `vmap` a stack of the injection chain
+        # w_0 -> w_1 -> ... that becomes the root of a fused loop is evaluated element by
+        # element, each element recomputing the chain (and its powers) up to itself.
         n1 = self.order + 1
-        w = self._injections(coeffs, z, sample)
-        u = jnp.reshape(jnp.asarray(u, dtype=z.dtype), (1,))
-        # zp = (z_0..z_n, u, 0, ..., 0): the shifted slices zp[l : l + n1] are (z_{i+l})_i.
-        zp = jnp.concatenate([z, u, jnp.zeros((len(flow) - 1,), dtype=z.dtype)])
-        z_next = z + dt * w
-        for lag, c in enumerate(flow, start=1):
-            z_next = z_next + c * zp[lag : lag + n1]
-        return z_next, w
+        ws = self._injection_list(coeffs, z, sample)
+        u = jnp.asarray(u, dtype=z.dtype)
+        # zp = (z_0..z_n, u): the shifted entries zp[i + l] are z_{i+l}, zero past u.
+        zp = [z[i] for i in range(n1)] + [u]
+        z_next = []
+        for i in range(n1):
+            zi = zp[i] + dt * ws[i]
+            for lag, c in enumerate(flow, start=1):
+                if i + lag < len(zp):
+                    zi = zi + c * zp[i + lag]
+            z_next.append(zi)
+        ws, z_next = jax.lax.optimization_barrier((ws, z_next))
+        return jnp.stack(z_next), jnp.stack(ws)
 
     def _check_state(self, z, sample) -> tuple[Array, Array]:
         z = jnp.asarray(z)

@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
-__all__ = ["cos", "sin", "sincos"]
+__all__ = ["cbrt", "cos", "sin", "sincos"]
 
 _TWO_OVER_PI = 6.36619772367581382433e-01
 _PIO2_1 = 1.57079632673412561417e00  # first 33 bits of pi/2
@@ -104,3 +104,69 @@ def sin(x: Float[ArrayLike, "*shape"]) -> Float[Array, "*shape"]:
 def cos(x: Float[ArrayLike, "*shape"]) -> Float[Array, "*shape"]:
     r"""$\cos x$ by `sincos` (XLA merges it with a `sin` of the same argument)."""
     return sincos(x)[1]
+
+
+# --------------------------------------------------------------------------------------
+# Cube root
+# --------------------------------------------------------------------------------------
+_CBRT_B1 = 715094163  # (1023 - 1023/3 - 0.03306235651) * 2**20
+_CBRT_P = (
+    1.87595182427177009643,
+    -1.88497979543377169875,
+    1.621429720105354466140,
+    -0.758397934778766047437,
+    0.145996192886612446982,
+)
+
+
+@jax.jit
+def _cbrt(x):
+    bits = jax.lax.bitcast_convert_type(x, jnp.uint64)
+    sign = bits & jnp.uint64(0x8000000000000000)
+    high = ((bits >> jnp.uint64(32)) & jnp.uint64(0x7FFFFFFF)).astype(jnp.uint32)
+    high_t = high // jnp.uint32(3) + jnp.uint32(_CBRT_B1)
+    t = jax.lax.bitcast_convert_type(sign | (high_t.astype(jnp.uint64) << jnp.uint64(32)), x.dtype)
+    # cbrt(x) = t * cbrt(x / t**3) ~= t * P(t**3 / x), to about 23 bits
+    r = (t * t) * (t / x)
+    p0, p1, p2, p3, p4 = _CBRT_P
+    t = t * ((p0 + r * (p1 + r * p2)) + ((r * r) * r) * (p3 + r * p4))
+    # round t away from zero to 23 bits, so that t * t below is exact
+    tb = jax.lax.bitcast_convert_type(t, jnp.uint64)
+    tb = (tb + jnp.uint64(0x80000000)) & jnp.uint64(0xFFFFFFFFC0000000)
+    t = jax.lax.bitcast_convert_type(tb, x.dtype)
+    # one Newton step to 53 bits (error < 0.667 ulp)
+    s = t * t
+    r = x / s
+    w = t + t
+    r = (r - t) / (w + r)
+    t = t + t * r
+    # Zeros and subnormals give a signed zero (XLA's CPU arithmetic reads subnormal inputs
+    # as zero, as its own `cbrt` does); infinities and NaN give themselves.
+    tiny = high < jnp.uint32(0x00100000)
+    t = jnp.where(tiny, jnp.copysign(jnp.zeros_like(x), x), t)
+    return jnp.where(jnp.isfinite(x), t, x + x)
+
+
+@jax.custom_jvp
+def cbrt(x: Float[ArrayLike, "*shape"]) -> Float[Array, "*shape"]:
+    r"""$\sqrt[3]{x}$ elementwise with plain arithmetic that XLA vectorizes (XLA's float64
+    `cbrt` on CPU is a scalar library call, about 11 ns per element against 0.8 ns for
+    `sqrt`).
+
+    Method of fdlibm's `cbrt` (FreeBSD `s_cbrt.c`, whose constants are used): an estimate
+    from the exponent bits divided by 3, a degree-4 polynomial to about 23 bits, rounded so
+    that its square is exact, and one Newton step; error below 0.667 ulp (tested against
+    NumPy to 1 ulp; zeros, infinities and NaN give themselves; subnormal inputs give a signed
+    zero, as XLA's `cbrt`, since XLA's CPU arithmetic reads them as zero). The derivative is
+    $\tfrac13 x^{-2/3}$, as for `jnp.cbrt`."""
+    x = jnp.asarray(x)
+    if x.dtype != jnp.float64:
+        return jnp.cbrt(x)
+    return _cbrt(x)
+
+
+@cbrt.defjvp
+def _cbrt_jvp(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    c = cbrt(x)
+    return c, dx * (1.0 / 3.0) / (c * c)

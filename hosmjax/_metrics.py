@@ -109,18 +109,27 @@ class MetricsAccumulator(eqx.Module):
             force_min=jnp.where(alive, jnp.minimum(self.force_min, f), self.force_min),
             force_tv=self.force_tv + jnp.where(tv_on, jnp.abs(f - self.force_prev), 0.0),
         )
-        if full:
-            est = signals.estimates[:, :4]  # (output, order)
-            true = signals.true_derivatives[:4].T  # (output, order)
-            d_est = (est - true) ** 2
-            d_est = d_est.at[3, 2:].set(0.0)
-            d_dist = (signals.disturbance_estimate - signals.lumped_disturbance) ** 2
-            new.update(
-                n_full=self.n_full + w,
-                sum_est2=self.sum_est2 + w * d_est,
-                sum_dist2=self.sum_dist2 + w * d_dist,
-            )
-        return dataclasses.replace(self, **new)
+        acc = dataclasses.replace(self, **new)
+        return acc.update_full(signals, t, alive, settle_time) if full else acc
+
+    def update_full(
+        self, signals, t: Float[Array, ""], alive: Bool[Array, ""], settle_time: float
+    ) -> MetricsAccumulator:
+        """Fold in the ground-truth errors of a logged step's `Signals` at time `t` (the
+        estimation and disturbance-estimate errors); `update(..., full=True)` does this
+        after the per-step terms."""
+        w = jnp.where(alive & (t >= settle_time), 1.0, 0.0)
+        est = signals.estimates[:, :4]  # (output, order)
+        true = signals.true_derivatives[:4].T  # (output, order)
+        d_est = (est - true) ** 2
+        d_est = d_est.at[3, 2:].set(0.0)
+        d_dist = (signals.disturbance_estimate - signals.lumped_disturbance) ** 2
+        return dataclasses.replace(
+            self,
+            n_full=self.n_full + w,
+            sum_est2=self.sum_est2 + w * d_est,
+            sum_dist2=self.sum_dist2 + w * d_dist,
+        )
 
     def finalize(self, status, fail_time, dt: float) -> dict[str, Array]:
         """The per-case metrics (see the module docstring)."""

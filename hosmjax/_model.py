@@ -153,29 +153,39 @@ def quadrotor_rhs(
 
 @jax.jit
 def _quadrotor_rhs(x, u, A, params):
-    psi, theta, phi = x[3], x[4], x[5]
-    vel = x[6:9]
-    w = x[9:12]
-    zeta, xi = x[12], x[13]
-    # Written out componentwise: small matrix products and `cross` become batched `dot`s
-    # and copies under `vmap`, which XLA cannot fuse with the rest of the step.
-    euler_dot = euler_rates(theta, phi, w)
-    n = thrust_direction(psi, theta, phi)
+    return jnp.stack(_quadrotor_rhs_parts(tuple(x[i] for i in range(14)), u, A, params))
+
+
+@jax.jit
+def _quadrotor_rhs_parts(xs, u, A, params):
+    """`quadrotor_rhs` on the state as a tuple of 14 scalars, returning a tuple of 14.
+
+    The plant's solver steps the state in this form (see `plant_step`). Written out
+    componentwise and stacked nowhere inside: under `vmap`, small matrix products become
+    batched `dot`s, and every intermediate `stack` that becomes the root of one of XLA's
+    fused loops is evaluated element by element, each element recomputing the sines it
+    shares with the others."""
+    psi, theta, phi = xs[3], xs[4], xs[5]
+    p, q, r = xs[9], xs[10], xs[11]
+    zeta, xi = xs[12], xs[13]
+    spsi, cpsi = sincos(psi)
+    st, ct = sincos(theta)
+    sp, cp = sincos(phi)
+    # (psi', theta', phi') = M(theta, phi) w, as in `euler_rates`
+    a = sp * q + cp * r
+    euler_dot = (a / ct, cp * q - sp * r, p + a * st / ct)
+    # n = R e3, as in `thrust_direction`
+    n = (cp * cpsi * st + sp * spsi, cp * st * spsi - cpsi * sp, ct * cp)
     m = params.m
-    acc = jnp.stack(
-        [(A[0] - zeta * n[0]) / m, (A[1] - zeta * n[1]) / m, (A[2] - zeta * n[2]) / m + params.g]
-    )
-    p, q, r = w[0], w[1], w[2]
+    acc = ((A[0] - zeta * n[0]) / m, (A[1] - zeta * n[1]) / m, (A[2] - zeta * n[2]) / m + params.g)
     Ix, Iy, Iz = params.Ix, params.Iy, params.Iz
     # J w' = -w x (J w) + torque with J = diag(Ix, Iy, Iz)
-    w_dot = jnp.stack(
-        [
-            ((Iy - Iz) * q * r + A[3] + params.d * u[1]) / Ix,
-            ((Iz - Ix) * p * r + A[4] + params.d * u[2]) / Iy,
-            ((Ix - Iy) * p * q + A[5] + u[3]) / Iz,
-        ]
+    w_dot = (
+        ((Iy - Iz) * q * r + A[3] + params.d * u[1]) / Ix,
+        ((Iz - Ix) * p * r + A[4] + params.d * u[2]) / Iy,
+        ((Ix - Iy) * p * q + A[5] + u[3]) / Iz,
     )
-    return jnp.concatenate([vel, euler_dot, acc, w_dot, jnp.stack([xi, u[0]])])
+    return (xs[6], xs[7], xs[8], *euler_dot, *acc, *w_dot, xi, u[0])
 
 
 def drift(x: Float[Array, "14"], params: QuadrotorParams) -> Float[Array, "14"]:

@@ -86,7 +86,9 @@ from ._simulation import (
     Case,
     ClosedLoop,
     SimulationConfig,
-    control_step,
+    _logged_block,
+    _signals,
+    _step,
     initial_state,
     wind_process,
 )
@@ -276,10 +278,10 @@ def case_metrics(
 ) -> tuple[dict[str, Array], Float[Array, "n_logs 4"]]:
     r"""Simulate one case with the metrics accumulated in the scan carry.
 
-    Outer scan over blocks of ``every`` steps: the block's first step is a logging step
-    (`control_step(..., log=True)`: the ground truth $y^{(k)}$ by nested `jvp` and $\xi_d$)
-    for the estimation and disturbance-estimate errors; the others are cheap steps whose
-    `StepSummary` (tracking error, rotor forces, tilt) feeds the other metrics.
+    Outer scan over blocks of ``every`` steps: every step's `StepSummary` (tracking error,
+    rotor forces, tilt) feeds the per-step metrics; the block's first step is also logged
+    (its `Signals`, with the ground truth $y^{(k)}$ by nested `jvp` and $\xi_d$, built after
+    the block from the step's record) for the estimation and disturbance-estimate errors.
     Returns the metrics and the tracking error at every block start."""
     config = group_config(statics)
     every = config.log_every
@@ -287,21 +289,22 @@ def case_metrics(
     band = float(statics["metrics.settling_band"])
     process = wind_process(case, config)
 
-    def step(c, k, full):
+    def step(c, k):
         carry, acc = c
         alive = carry.status == STATUS_OK
         t = jnp.asarray(k, jnp.float64) * config.dt
-        carry, sig = control_step(loop, case, config, carry, k, full, process)
-        return (carry, acc.update(sig, t, alive, settle, band, full)), sig.tracking_error
+        carry, summary, record = _step(loop, case, config, carry, k, process)
+        acc = acc.update(summary, t, alive, settle, band, full=False)
+        return (carry, acc), (record, alive)
 
     def block(c, i):
         k0 = i * every
-        c, e = step(c, k0, True)
-        if every > 1:
-            c, _ = jax.lax.scan(
-                lambda c_, k: (step(c_, k, False)[0], None), c, k0 + jnp.arange(1, every)
-            )
-        return c, e
+        (carry, acc), (record, alive) = _logged_block(step, c, k0, every)
+        # The ground-truth metrics of the block's first step (the logging step).
+        signals = _signals(loop, case, config, k0, record)
+        t0 = jnp.asarray(k0, jnp.float64) * config.dt
+        acc = acc.update_full(signals, t0, alive, settle)
+        return (carry, acc), signals.tracking_error
 
     c0 = (initial_state(loop, case, process), MetricsAccumulator.zeros())
     (final, acc), trace = jax.lax.scan(block, c0, jnp.arange(config.n_logs))

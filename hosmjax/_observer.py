@@ -21,7 +21,6 @@ disturbance estimate $\hat\xi$ that the outer loop (14) subtracts.
 from __future__ import annotations
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
@@ -134,9 +133,11 @@ class HOSMObserver(eqx.Module):
         this step (their filtered values are in `state.filtered`).
         """
         pos_diff, yaw_diff = self.differentiators()
-        pos, w_pos = jax.vmap(lambda z, y, u: pos_diff.step(z, y, dt, u))(
-            state.position, measurement[:3], v[:3]
-        )
+        # One differentiator per axis, unrolled: a `vmap` over the three axes would make the
+        # axis the innermost (unit-stride) dimension of every fused loop under the case batch.
+        steps = [pos_diff.step(state.position[i], measurement[i], dt, v[i]) for i in range(3)]
+        pos = jnp.stack([z for z, _ in steps])
+        w_pos = jnp.stack([w for _, w in steps])
         yaw, w_yaw = yaw_diff.step(state.yaw, measurement[3], dt, v[3])
         raw = jnp.concatenate([w_pos[:, 3], w_yaw[1:2]])
         gain = -jnp.expm1(-dt / self.filter_time_constant)

@@ -33,6 +33,7 @@ from ._fastmath import cos
 from ._lie import RELATIVE_DEGREE, decoupling_terms, flow_derivatives, quadrotor_lie_derivatives
 from ._model import (
     QuadrotorParams,
+    _quadrotor_rhs_parts,
     hover_state,
     output,
     quadrotor_rhs,
@@ -102,12 +103,6 @@ def plant_dynamics(
     return quadrotor_rhs(x, u, A, args.params)
 
 
-def _vector_field(t, x, args):
-    u, plant_args = args
-    return plant_dynamics(t, x, u, plant_args)
-
-
-_TERM = diffrax.ODETerm(_vector_field)
 
 
 def plant_step(
@@ -120,14 +115,37 @@ def plant_step(
     substeps: int = 1,
 ) -> Float[Array, "14"]:
     """Advance the plant over one control period with the input held, in `substeps` fixed
-    steps of `solver` (diffrax's `solver.step`)."""
+    steps of `solver` (diffrax's `solver.step`).
+
+    The solver steps the state as a tuple of 14 scalars (a pytree, which diffrax takes as
+    it is) and the vector field is `plant_dynamics` written on that tuple: under `vmap`
+    every component is then a contiguous array over the cases. With the state as one
+    (14,) array, each stage's derivative is a concatenation, which XLA's fused loops
+    evaluate element by element (the case axis strided, the shared sines recomputed per
+    component): measured 2.3 against 0.94 us per case-step for the RK4 step at N = 4096.
+    The values are those of the array form up to rounding."""
     h = dt / substeps
+    xs = _unstack(x)
     for i in range(substeps):
         ta = t0 + i * h
         tb = ta + h
-        state = solver.init(_TERM, ta, tb, x, (u, args))
-        x, _, _, _, _ = solver.step(_TERM, ta, tb, x, (u, args), state, made_jump=False)
-    return x
+        state = solver.init(_TUPLE_TERM, ta, tb, xs, (u, args))
+        xs, _, _, _, _ = solver.step(_TUPLE_TERM, ta, tb, xs, (u, args), state, made_jump=False)
+    return jnp.stack(xs)
+
+
+def _unstack(x):
+    return tuple(x[i] for i in range(x.shape[0]))
+
+
+def _tuple_vector_field(t, xs, args):
+    """`plant_dynamics` on the state as a tuple of scalars (`plant_step`)."""
+    u, plant_args = args
+    A = plant_args.disturbance(t, jnp.stack(xs), plant_args.wind)
+    return _quadrotor_rhs_parts(xs, u, A, plant_args.params)
+
+
+_TUPLE_TERM = diffrax.ODETerm(_tuple_vector_field)
 
 
 def true_output_derivatives(
@@ -262,8 +280,8 @@ class SimulationConfig(eqx.Module):
     - `duration` [s] $> 0$: a whole number of `dt * log_every` (default 60).
     - `log_every` $\ge 1$: log one sample every `log_every` steps (default 10).
     - `solver`: a diffrax solver for the plant over each period (default
-      `RK4(scan_kind="bounded")`: its stage loop costs half of the default kind's, and stays
-      reverse-differentiable).
+      `RK4(scan_kind="bounded")`: its stage loop is differentiable in forward and reverse
+      mode, and costs no more than the other kinds in the loop).
     - `substeps` $\ge 1$: plant steps per control period (default 1).
     """
 
@@ -408,6 +426,30 @@ def control_step(
     """One sampling period of the closed loop; returns the new carry and, when `log`, the
     full `Signals` at $t_k$, else the cheap `StepSummary`. `wind_process` is
     `case.turbulence` discretized at `config.dt` (see `wind_process`)."""
+    next_carry, summary, record = _step(loop, case, config, carry, k, wind_process)
+    if not log:
+        return next_carry, summary
+    return next_carry, _signals(loop, case, config, k, record)
+
+
+class _StepRecord(eqx.Module):
+    """What `Signals` needs of one step beyond its inputs: kept by the logging blocks of
+    `simulate` and the Monte Carlo metrics, so that a logged step is the same compiled step
+    as the others and the ground truth is computed once per block."""
+
+    x: Float[Array, "14"]
+    wind: Float[Array, "3"]
+    estimates: Float[Array, "4 5"]
+    virtual_input: Float[Array, "4"]
+    inputs: Float[Array, "4"]
+    injections: Float[Array, "4"]
+    disturbance_estimate: Float[Array, "4"]
+    inner_state: Float[Array, "14"]
+    status: Int[Array, ""]
+
+
+def _step(loop, case, config, carry, k, wind_process):
+    """`control_step`'s step: the new carry, its `StepSummary` and its `_StepRecord`."""
     dt = config.dt
     t = jnp.asarray(k, jnp.float64) * dt
     x, obs = carry.x, carry.observer
@@ -475,36 +517,71 @@ def control_step(
     )
     controls = jnp.concatenate([x[12:13], ubar[1:]])
     forces = rotor_forces(controls, case.params)
-    if not log:
-        est_err = jnp.stack([obs.position[:, 0] - x[0:3], obs.position[:, 1] - x[6:9]], axis=1)
-        return next_carry, StepSummary(
-            tracking_error=e_now,
-            rotor_forces=forces,
-            inputs=ubar,
-            estimation_error=est_err,
-            tilt=jnp.maximum(jnp.abs(x[4]), jnp.abs(x[5])),
-            status=next_carry.status,
-        )
+    est_err = jnp.stack([obs.position[:, 0] - x[0:3], obs.position[:, 1] - x[6:9]], axis=1)
+    summary = StepSummary(
+        tracking_error=e_now,
+        rotor_forces=forces,
+        inputs=ubar,
+        estimation_error=est_err,
+        tilt=jnp.maximum(jnp.abs(x[4]), jnp.abs(x[5])),
+        status=next_carry.status,
+    )
+    record = _StepRecord(
+        x=x,
+        wind=wind,
+        estimates=y_est,
+        virtual_input=v,
+        inputs=ubar,
+        injections=raw,
+        disturbance_estimate=obs.filtered,
+        inner_state=x_in,
+        status=next_carry.status,
+    )
+    return next_carry, summary, record
 
+
+def _signals(loop: ClosedLoop, case: Case, config: SimulationConfig, k, rec: _StepRecord):
+    """The `Signals` at $t_k$ of the step recorded in `rec`."""
+    t = jnp.asarray(k, jnp.float64) * config.dt
+    x, ubar = rec.x, rec.inputs
+    yd = loop.reference.derivatives(t, 4)
+    args = PlantArgs(params=case.params, disturbance=case.disturbance, wind=rec.wind)
     true_der = true_output_derivatives(t, x, ubar, args)
-    signals = Signals(
+    controls = jnp.concatenate([x[12:13], ubar[1:]])
+    return Signals(
         t=t,
         state=x,
         reference=yd,
         true_derivatives=true_der,
-        estimates=y_est,
-        tracking_error=e_now,
-        virtual_input=v,
+        estimates=rec.estimates,
+        tracking_error=output(x) - yd[0],
+        virtual_input=rec.virtual_input,
         inputs=ubar,
         controls=controls,
-        rotor_forces=forces,
-        injections=raw,
-        disturbance_estimate=obs.filtered,
-        lumped_disturbance=_top_derivative(true_der) - v,
-        inner_state=x_in,
-        status=next_carry.status,
+        rotor_forces=rotor_forces(controls, case.params),
+        injections=rec.injections,
+        disturbance_estimate=rec.disturbance_estimate,
+        lumped_disturbance=_top_derivative(true_der) - rec.virtual_input,
+        inner_state=rec.inner_state,
+        status=rec.status,
     )
-    return next_carry, signals
+
+
+def _logged_block(step, carry, k0, every: int):
+    r"""Steps $k_0, \dots, k_0 + $ `every` $- 1$ of `step(carry, k) -> (carry, record)` in one
+    `lax.scan`, keeping the record of step $k_0$ (selected with `where`). The logging step is
+    the same code as the others, so the loop compiles one step; returns `(carry, record)`."""
+
+    def inner(c, k):
+        c_, held = c
+        c_, rec = step(c_, k)
+        held = jax.tree_util.tree_map(lambda a, b: jnp.where(k == k0, a, b), rec, held)
+        return (c_, held), None
+
+    shapes = jax.eval_shape(lambda c: step(c, k0)[1], carry)
+    held0 = jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), shapes)
+    (carry, held), _ = jax.lax.scan(inner, (carry, held0), k0 + jnp.arange(every))
+    return carry, held
 
 
 def wind_process(case: Case, config: SimulationConfig) -> DiscreteDryden | None:
@@ -539,16 +616,14 @@ def simulate(loop: ClosedLoop, case: Case, config: SimulationConfig) -> Simulati
     every = config.log_every
     process = wind_process(case, config)
 
+    def step(c, k):
+        c, _, record = _step(loop, case, config, c, k, process)
+        return c, record
+
     def block(carry, i):
         k0 = i * every
-        carry, signals = control_step(loop, case, config, carry, k0, True, process)
-
-        def inner(c, k):
-            return control_step(loop, case, config, c, k, False, process)[0], None
-
-        if every > 1:
-            carry, _ = jax.lax.scan(inner, carry, k0 + jnp.arange(1, every))
-        return carry, signals
+        carry, record = _logged_block(step, carry, k0, every)
+        return carry, _signals(loop, case, config, k0, record)
 
     carry0 = initial_state(loop, case, process)
     final, traj = jax.lax.scan(block, carry0, jnp.arange(config.n_logs))

@@ -1,11 +1,12 @@
-"""The vectorizable sine and cosine: accuracy in ulp against NumPy, derivatives, edge cases."""
+"""The vectorizable sine, cosine and cube root: accuracy in ulp against NumPy, derivatives,
+edge cases."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from hosmjax._fastmath import cos, sin, sincos
+from hosmjax._fastmath import cbrt, cos, sin, sincos
 
 
 def _ulp_error(got, want):
@@ -43,3 +44,34 @@ def test_derivatives_are_the_calculus_of_sin_and_cos():
 
 def test_dtype_preserved():
     assert sincos(jnp.asarray(0.3))[0].dtype == jnp.float64
+
+
+_TINY = np.finfo(np.float64).tiny  # smallest normal
+
+
+def test_cbrt_within_one_ulp_of_numpy_over_every_exponent():
+    rng = np.random.default_rng(1)
+    n = 200_000
+    x = rng.uniform(-1.0, 1.0, n) * 2.0 ** rng.integers(-1021, 1024, n)
+    x = x[np.abs(x) >= _TINY]  # normal numbers; subnormals are below
+    x = np.concatenate([x, rng.uniform(0.0, 10.0, 50_000), [1.0, 8.0, -27.0, 1e300, _TINY]])
+    got = np.asarray(jax.jit(cbrt)(jnp.asarray(x)))
+    assert _ulp_error(got, np.cbrt(x)) <= 1.0
+    np.testing.assert_array_equal(got[-5:-1], [1.0, 2.0, -3.0, 1e100])
+
+
+def test_cbrt_special_values_match_xla():
+    x = np.array([0.0, -0.0, np.inf, -np.inf, np.nan, 5e-324, -1e-310])
+    got = np.asarray(cbrt(jnp.asarray(x)))
+    want = np.asarray(jax.jit(jnp.cbrt)(jnp.asarray(x)))  # subnormals read as zero on CPU
+    np.testing.assert_array_equal(got, want)
+    np.testing.assert_array_equal(np.signbit(got), np.signbit(want))
+
+
+def test_cbrt_derivative_is_one_third_x_to_the_minus_two_thirds():
+    x = jnp.asarray([0.001, 0.5, 2.0, 30.0, -8.0])
+    d = jax.vmap(jax.grad(cbrt))(x)
+    np.testing.assert_allclose(d, np.cbrt(np.asarray(x)) ** -2 / 3.0, rtol=4e-16)
+    d2 = jax.vmap(jax.grad(jax.grad(cbrt)))(x)  # (x^(1/3))'' = -2/9 x^(-5/3)
+    np.testing.assert_allclose(d2, -2.0 / 9.0 * np.cbrt(np.asarray(x)) ** -5, rtol=1e-15)
+    assert cbrt(jnp.asarray(0.3)).dtype == jnp.float64

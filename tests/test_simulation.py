@@ -179,3 +179,76 @@ def test_no_noise_stream_equals_zero_noise():
     x = {k: np.asarray(r.trajectory.state) for k, r in runs.items()}
     np.testing.assert_array_equal(x["none"], x["zero"])
     assert np.max(np.abs(x["noisy"] - x["none"])) > 0
+
+
+def _plant_args_and_state(seed=0):
+    case = hj.paper_case("b")
+    args = hj.PlantArgs(params=case.params, disturbance=case.disturbance, wind=jnp.zeros(3))
+    rng = np.random.default_rng(seed)
+    x = np.array(hj.hover_state(case.params), dtype=float)
+    x[:12] += 0.1 * rng.standard_normal(12)
+    u = jnp.asarray([0.3, 0.02, -0.01, 0.005])
+    return jnp.asarray(x), u, args
+
+
+def test_plant_step_equals_diffrax_rk4_on_the_array_field():
+    """The plant steps the state as a tuple of scalars; one RK4 step of diffrax on the
+    (14,) array field `plant_dynamics` gives the same state to rounding."""
+    solver = hj.SimulationConfig().solver
+    term = diffrax.ODETerm(lambda t, x, a: hj.plant_dynamics(t, x, a[0], a[1]))
+    for seed in range(3):
+        x, u, args = _plant_args_and_state(seed)
+        t0, t1 = jnp.asarray(45.0), jnp.asarray(45.0 + 1e-2)  # every force switched on
+        state = solver.init(term, t0, t1, x, (u, args))
+        want = solver.step(term, t0, t1, x, (u, args), state, made_jump=False)[0]
+        got = jax.jit(hj.plant_step, static_argnums=(0, 4))(solver, x, u, t0, 1e-2, args)
+        scale = np.maximum(np.abs(np.asarray(want)), 1.0)
+        assert np.max(np.abs(np.asarray(got - want)) / scale) < 1e-14
+        assert not np.array_equal(np.asarray(got), np.asarray(x))
+
+
+def test_plant_step_converges_at_fourth_order():
+    """Error of `substeps` RK4 steps over 0.2 s with the input held, against an adaptive
+    Dopri8 solution: the fitted order is 4."""
+    x, u, args = _plant_args_and_state(1)
+    t0, h = 45.0, 0.2
+    ref = diffrax.diffeqsolve(
+        diffrax.ODETerm(lambda t, x_, a: hj.plant_dynamics(t, x_, u, a)),
+        diffrax.Dopri8(),
+        t0=t0,
+        t1=t0 + h,
+        dt0=1e-3,
+        y0=x,
+        args=args,
+        stepsize_controller=diffrax.PIDController(rtol=1e-13, atol=1e-15),
+        max_steps=100_000,
+    ).ys[-1]
+    solver = hj.SimulationConfig().solver
+    subs = (1, 2, 4, 8)
+    errs = [
+        float(jnp.max(jnp.abs(hj.plant_step(solver, x, u, jnp.asarray(t0), h, args, n) - ref)))
+        for n in subs
+    ]
+    slope = np.polyfit(np.log(h / np.asarray(subs)), np.log(errs), 1)[0]
+    assert 3.8 < slope < 4.2, (slope, errs)
+
+
+def test_logged_samples_equal_control_step_with_log():
+    """`simulate` logs the first step of each block from the record kept in its scan; the
+    samples equal `control_step(..., log=True)` stepped one at a time."""
+    loop = hj.paper_loop()
+    case = hj.paper_case("b")
+    cfg = hj.SimulationConfig(dt=1e-3, duration=0.04, log_every=5)
+    traj = jax.jit(lambda c: hj.simulate(loop, c, cfg))(case).trajectory
+    step = jax.jit(lambda c, k, log: hj.control_step(loop, case, cfg, c, k, log), static_argnums=2)
+    carry = hj.initial_state(loop, case)
+    for k in range(cfg.n_steps):
+        if k % cfg.log_every == 0:
+            carry, sig = step(carry, k, True)
+            i = k // cfg.log_every
+            for name in type(sig).__dataclass_fields__:
+                want = getattr(sig, name)
+                got = getattr(traj, name)[i]
+                np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12, err_msg=name)
+        else:
+            carry = step(carry, k, False)[0]
