@@ -229,8 +229,14 @@ def fig09(ds):
     return fig
 
 
+def _clip_time(t) -> float:
+    """Start of the time range the y limits are fitted to: 3 s, or half of a shorter run."""
+    return min(3.0, 0.5 * float(t[-1]))
+
+
 def _fig_forces(ds, name):
     t = ds.time.values
+    clip = _clip_time(t)
     fig, axes = plt.subplots(4, 2, figsize=(7, 6.5), sharex=True, sharey="row",
                              constrained_layout=True)  # fmt: skip
     for j, case in enumerate(ds.case.values):
@@ -240,7 +246,7 @@ def _fig_forces(ds, name):
             f = ds.rotor_forces.sel(case=case, rotor=r).values
             _envelope(ax, t, f, f"C{i}", label="bin mean (band: min-max)")
             if j == len(ds.case.values) - 1:  # rows share y: one range over every column
-                late = t >= min(3.0, 0.5 * t[-1])
+                late = t >= clip
                 both = ds.rotor_forces.sel(rotor=r).values[:, late]
                 lo, hi = np.percentile(both, [0.5, 99.5])
                 pad = 0.1 * (hi - lo) + 0.05
@@ -258,7 +264,7 @@ def _fig_forces(ds, name):
                 ins.set_xticks([30.0, 30.25, 30.5])
         axes[-1, j].set_xlabel("time [s]")
     fig.suptitle(CAPTIONS[name] + " (logged every 10 ms)\n"
-                 "y range: 0.5-99.5 % of t > 3 s; the literal reading's switch transients\n"
+                 f"y range: 0.5-99.5 % of t > {clip:g} s; the literal reading's switch transients\n"
                  "are clipped (their size is in the claims report)", fontsize=10)
     return fig
 
@@ -274,6 +280,7 @@ def fig12(ds):
 def _fig_dist(ds, name):
     t = ds.time.values
     s = _thin(t.size)
+    clip = _clip_time(t)
     fig, axes = plt.subplots(4, 2, figsize=(7, 6.5), sharex=True, sharey="row",
                              constrained_layout=True)  # fmt: skip
     for j, case in enumerate(ds.case.values):
@@ -285,7 +292,7 @@ def _fig_dist(ds, name):
             _envelope(ax, t, est, "C0", label=r"estimate $z_f$ (band: min-max)")
             ax.plot(t[s], tru[s], "k", lw=0.8, label=r"lumped $\xi_d = y^{(r)} - v$")
             # scale to the signal after the initial transient (the first seconds reach +-4)
-            late = t >= min(3.0, 0.5 * t[-1])
+            late = t >= clip
             lim = 1.15 * max(np.abs(tru[late]).max(), np.percentile(np.abs(est[late]), 99.5))
             ax.set_ylim(-lim, lim)
             if j == 0:
@@ -293,7 +300,9 @@ def _fig_dist(ds, name):
             if i == 0 and j == 0:
                 ax.legend(loc="lower left", fontsize=6)
         axes[-1, j].set_xlabel("time [s]")
-    fig.suptitle(CAPTIONS[name] + " vs the lumped ground truth (y range clips the first 3 s)")
+    fig.suptitle(
+        CAPTIONS[name] + f" vs the lumped ground truth (y range clips the first {clip:g} s)"
+    )
     return fig
 
 

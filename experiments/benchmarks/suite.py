@@ -252,13 +252,13 @@ def main(argv=None) -> int:
         results["numpy"] = bench_numpy([64] if a.quick else [1024, 4096],
                                        20 if a.quick else 200, a.repeats)  # fmt: skip
     if "loop" in a.sections and "numpy" in a.sections:
+        # The observer loop against the faster NumPy variant at the same N (the yardstick's
+        # largest), or at the loop's largest N when the loop did not run that size.
+        numpy_n = max(x["n_cases"] for x in results["numpy"])
         big = [r for r in results["loop"] if r["loop"] == "observer"]
-        best_jax = max(big, key=lambda r: r["n_cases"])
-        ref = [
-            r
-            for r in results["numpy"]
-            if r["n_cases"] == max(x["n_cases"] for x in results["numpy"])
-        ]
+        same = [r for r in big if r["n_cases"] == numpy_n]
+        best_jax = same[0] if same else max(big, key=lambda r: r["n_cases"])
+        ref = [r for r in results["numpy"] if r["n_cases"] == numpy_n]
         best_np = max(ref, key=lambda r: r["case_steps_per_s"])
         ratio = best_jax["case_steps_per_s"] / best_np["case_steps_per_s"]
         results["speedup_vs_numpy"] = dict(
