@@ -101,9 +101,14 @@ class SwitchedSinusoid(AbstractDisturbance):
         check_range("SwitchedSinusoid.frequency", self.frequency, low=0.0, low_inclusive=True)
 
     def __call__(self, t, x, wind):
-        shift = self.delayed * self.switch_time
-        value = self.amplitude * sin(self.frequency * (t - shift) + self.phase)
-        return jnp.where(t >= self.switch_time, value, 0.0)
+        # componentwise: under `vmap` each component is then a contiguous array over the cases
+        # (a (6,) vector puts the component axis innermost in XLA's fused loops)
+        parts = []
+        for k in range(6):
+            shift = self.delayed[k] * self.switch_time[k]
+            value = self.amplitude[k] * sin(self.frequency[k] * (t - shift) + self.phase[k])
+            parts.append(jnp.where(t >= self.switch_time[k], value, 0.0))
+        return jnp.stack(parts)
 
 
 class AerodynamicDrag(AbstractDisturbance):
