@@ -444,7 +444,6 @@ class _StepRecord(eqx.Module):
     inputs: Float[Array, "4"]
     injections: Float[Array, "4"]
     disturbance_estimate: Float[Array, "4"]
-    inner_state: Float[Array, "14"]
     status: Int[Array, ""]
 
 
@@ -470,12 +469,7 @@ def _step(loop, case, config, carry, k, wind_process):
     zf = obs.filtered if loop.compensate_disturbance else jnp.zeros(4, x.dtype)
     v = outer_loop(loop.controller, err, _top_derivative(yd), zf)
 
-    if loop.inner_state == "true":
-        x_in, rec_ok = x, jnp.asarray(True)
-    else:
-        x_in, rec_ok = reconstruct_state(
-            y_est[:3, :4], y_est[3, :2], x[12], x[13], loop.nominal
-        )
+    x_in, rec_ok = _inner_state(loop, x, y_est)
     b, delta = decoupling_terms(quadrotor_lie_derivatives(x_in, loop.nominal), RELATIVE_DEGREE)
     ok = (
         rec_ok
@@ -534,10 +528,17 @@ def _step(loop, case, config, carry, k, wind_process):
         inputs=ubar,
         injections=raw,
         disturbance_estimate=obs.filtered,
-        inner_state=x_in,
         status=next_carry.status,
     )
     return next_carry, summary, record
+
+
+def _inner_state(loop: ClosedLoop, x, y_est):
+    """The state the inner loop uses (`loop.inner_state`: the true one, or `reconstruct_state`
+    of the estimates) and whether it is defined."""
+    if loop.inner_state == "true":
+        return x, jnp.asarray(True)
+    return reconstruct_state(y_est[:3, :4], y_est[3, :2], x[12], x[13], loop.nominal)
 
 
 def _signals(loop: ClosedLoop, case: Case, config: SimulationConfig, k, rec: _StepRecord):
@@ -562,7 +563,9 @@ def _signals(loop: ClosedLoop, case: Case, config: SimulationConfig, k, rec: _St
         injections=rec.injections,
         disturbance_estimate=rec.disturbance_estimate,
         lumped_disturbance=_top_derivative(true_der) - rec.virtual_input,
-        inner_state=rec.inner_state,
+        # rebuilt from the record (the same function of the same inputs): keeping the (14,)
+        # array in the record would make every step materialize it
+        inner_state=_inner_state(loop, x, rec.estimates)[0],
         status=rec.status,
     )
 
