@@ -112,21 +112,30 @@ def euler_rate_matrix_inverse(theta, phi) -> Float[Array, "3 3"]:
 
 def thrust_direction(psi, theta, phi) -> Float[Array, "3"]:
     r"""Unit vector $R e_3$ such that the thrust force is $-\zeta R e_3$ (equations (4)-(6))."""
+    return jnp.stack(_thrust_direction_parts(psi, theta, phi))
+
+
+def _thrust_direction_parts(psi, theta, phi):
+    """`thrust_direction` as a tuple (no stack, see `_quadrotor_rhs_parts`)."""
     spsi, cpsi = sincos(psi)
     st, ct = sincos(theta)
     sp, cp = sincos(phi)
-    return jnp.stack([cp * cpsi * st + sp * spsi, cp * st * spsi - cpsi * sp, ct * cp])
+    return cp * cpsi * st + sp * spsi, cp * st * spsi - cpsi * sp, ct * cp
 
 
 def euler_rates(theta, phi, w: Float[Array, "3"]) -> Float[Array, "3"]:
     r"""$M(\theta, \phi)\,\omega$ written out: with $a = S_\phi q + C_\phi r$,
     $\psi' = a / C_\theta$, $\theta' = C_\phi q - S_\phi r$, $\phi' = p + a\,S_\theta / C_\theta$
     (equations (1)-(3))."""
+    return jnp.stack(_euler_rates_parts(theta, phi, w[0], w[1], w[2]))
+
+
+def _euler_rates_parts(theta, phi, p, q, r):
+    """`euler_rates` on scalars, as a tuple (no stack, see `_quadrotor_rhs_parts`)."""
     st, ct = sincos(theta)
     sp, cp = sincos(phi)
-    p, q, r = w[0], w[1], w[2]
     a = sp * q + cp * r
-    return jnp.stack([a / ct, cp * q - sp * r, p + a * st / ct])
+    return a / ct, cp * q - sp * r, p + a * st / ct
 
 
 def quadrotor_rhs(
@@ -168,14 +177,8 @@ def _quadrotor_rhs_parts(xs, u, A, params):
     psi, theta, phi = xs[3], xs[4], xs[5]
     p, q, r = xs[9], xs[10], xs[11]
     zeta, xi = xs[12], xs[13]
-    spsi, cpsi = sincos(psi)
-    st, ct = sincos(theta)
-    sp, cp = sincos(phi)
-    # (psi', theta', phi') = M(theta, phi) w, as in `euler_rates`
-    a = sp * q + cp * r
-    euler_dot = (a / ct, cp * q - sp * r, p + a * st / ct)
-    # n = R e3, as in `thrust_direction`
-    n = (cp * cpsi * st + sp * spsi, cp * st * spsi - cpsi * sp, ct * cp)
+    euler_dot = _euler_rates_parts(theta, phi, p, q, r)
+    n = _thrust_direction_parts(psi, theta, phi)  # R e3
     m = params.m
     acc = ((A[0] - zeta * n[0]) / m, (A[1] - zeta * n[1]) / m, (A[2] - zeta * n[2]) / m + params.g)
     Ix, Iy, Iz = params.Ix, params.Iy, params.Iz

@@ -103,8 +103,6 @@ def plant_dynamics(
     return quadrotor_rhs(x, u, A, args.params)
 
 
-
-
 def plant_step(
     solver: diffrax.AbstractSolver,
     x: Float[Array, "14"],
@@ -122,8 +120,9 @@ def plant_step(
     every component is then a contiguous array over the cases. With the state as one
     (14,) array, each stage's derivative is a concatenation, which XLA's fused loops
     evaluate element by element (the case axis strided, the shared sines recomputed per
-    component): measured 2.3 against 0.94 us per case-step for the RK4 step at N = 4096.
-    The values are those of the array form up to rounding."""
+    component): the RK4 step at N = 4096 took 2.3 us per case-step in that form, 0.43 us in
+    this one (`hosmjax bench`, stages). The values are those of the array form up to
+    rounding."""
     h = dt / substeps
     xs = _unstack(x)
     for i in range(substeps):
@@ -509,8 +508,7 @@ def _step(loop, case, config, carry, k, wind_process):
         status=jnp.where(running, new_status, carry.status),
         fail_time=jnp.where(running & (new_status != STATUS_OK), t, carry.fail_time),
     )
-    controls = jnp.concatenate([x[12:13], ubar[1:]])
-    forces = rotor_forces(controls, case.params)
+    _, forces = _controls_and_forces(x, ubar, case.params)
     est_err = jnp.stack([obs.position[:, 0] - x[0:3], obs.position[:, 1] - x[6:9]], axis=1)
     summary = StepSummary(
         tracking_error=e_now,
@@ -533,6 +531,12 @@ def _step(loop, case, config, carry, k, wind_process):
     return next_carry, summary, record
 
 
+def _controls_and_forces(x, ubar, params):
+    """The applied controls $(u_1 = \\zeta, u_2, u_3, u_4)$ and the rotor forces they need."""
+    controls = jnp.concatenate([x[12:13], ubar[1:]])
+    return controls, rotor_forces(controls, params)
+
+
 def _inner_state(loop: ClosedLoop, x, y_est):
     """The state the inner loop uses (`loop.inner_state`: the true one, or `reconstruct_state`
     of the estimates) and whether it is defined."""
@@ -548,7 +552,7 @@ def _signals(loop: ClosedLoop, case: Case, config: SimulationConfig, k, rec: _St
     yd = loop.reference.derivatives(t, 4)
     args = PlantArgs(params=case.params, disturbance=case.disturbance, wind=rec.wind)
     true_der = true_output_derivatives(t, x, ubar, args)
-    controls = jnp.concatenate([x[12:13], ubar[1:]])
+    controls, forces = _controls_and_forces(x, ubar, case.params)
     return Signals(
         t=t,
         state=x,
@@ -559,7 +563,7 @@ def _signals(loop: ClosedLoop, case: Case, config: SimulationConfig, k, rec: _St
         virtual_input=rec.virtual_input,
         inputs=ubar,
         controls=controls,
-        rotor_forces=rotor_forces(controls, case.params),
+        rotor_forces=forces,
         injections=rec.injections,
         disturbance_estimate=rec.disturbance_estimate,
         lumped_disturbance=_top_derivative(true_der) - rec.virtual_input,
