@@ -9,6 +9,7 @@ import jax as _jax
 
 _jax.config.update("jax_enable_x64", True)
 
+from ._compile import COMPILER_OPTIONS
 from ._controller import (
     ControllerGains,
     inner_loop,
@@ -137,6 +138,7 @@ __all__ = [
     "Case",
     "CaseMetrics",
     "ClosedLoop",
+    "COMPILER_OPTIONS",
     "ConstantDisturbance",
     "ConstantReference",
     "ControllerGains",

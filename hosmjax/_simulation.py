@@ -27,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
+from ._compile import COMPILER_OPTIONS
 from ._controller import ControllerGains, inner_loop, outer_loop
 from ._disturbances import AbstractDisturbance, NoDisturbance
 from ._fastmath import cos
@@ -619,7 +620,9 @@ def initial_state(
 
 
 def simulate(loop: ClosedLoop, case: Case, config: SimulationConfig) -> SimulationResult:
-    """Simulate one case (pure; `jax.jit`/`jax.vmap` it, or use `simulate_batch`)."""
+    """Simulate one case (pure; `jax.jit`/`jax.vmap` it, or use `simulate_batch`). Pass
+    ``compiler_options=COMPILER_OPTIONS`` to your `jax.jit` for the program `simulate_batch`
+    compiles (the same results, faster; see `COMPILER_OPTIONS`)."""
     every = config.log_every
     process = wind_process(case, config)
 
@@ -639,7 +642,7 @@ def simulate(loop: ClosedLoop, case: Case, config: SimulationConfig) -> Simulati
     )
 
 
-@eqx.filter_jit
+@eqx.filter_jit(compiler_options=COMPILER_OPTIONS)
 def _simulate_batch(loop, cases, config, loop_axis):
     return jax.vmap(simulate, in_axes=(loop_axis, 0, None))(loop, cases, config)
 

@@ -45,6 +45,7 @@ import numpy as np
 import optax
 from jaxtyping import Array, ArrayLike, Float
 
+from ._compile import COMPILER_OPTIONS
 from ._controller import ControllerGains, poly_from_poles
 from ._observer import HOSMObserver
 from ._simulation import (
@@ -483,7 +484,7 @@ def tune_gradient(
     params, frozen = eqx.partition(gains, mask)
     state = opt.init(params)
 
-    @eqx.filter_jit
+    @eqx.filter_jit(compiler_options=COMPILER_OPTIONS)
     def grad_step(params, state):
         loss, g = tuner.value_and_grad(params, frozen, train)
         g = jax.tree_util.tree_map(lambda a: jnp.where(jnp.isfinite(a), a, 0.0), g)
@@ -493,7 +494,7 @@ def tune_gradient(
             updates, state = opt.update(g, state, params)
         return eqx.apply_updates(params, updates), state, loss
 
-    exact = eqx.filter_jit(tuner.exact_loss)
+    exact = eqx.filter_jit(tuner.exact_loss, compiler_options=COMPILER_OPTIONS)
 
     history: list[dict] = []
     t0 = time.perf_counter()
@@ -543,7 +544,7 @@ def tune_cma(
     params, frozen = eqx.partition(gains, mask)
     flat, unravel = jax.flatten_util.ravel_pytree(params)
 
-    exact = eqx.filter_jit(tuner.exact_loss)
+    exact = eqx.filter_jit(tuner.exact_loss, compiler_options=COMPILER_OPTIONS)
 
     def to_gains(v):
         return eqx.combine(unravel(jnp.asarray(v)), frozen)
@@ -766,8 +767,8 @@ def run_tuning(path: str | Path, out: str | Path, *, steps: int | None = None,
     limit = 0.0
     if opts["chattering_ratio"] > 0:
         # the soft constraint: at most `chattering_ratio` times the paper gains' chattering
-        ref = eqx.filter_jit(batch_metrics)(paper.apply(base), train, config, opts["settle"],
-                                            opts["segment"], False)  # fmt: skip
+        metrics = eqx.filter_jit(batch_metrics, compiler_options=COMPILER_OPTIONS)
+        ref = metrics(paper.apply(base), train, config, opts["settle"], opts["segment"], False)
         limit = opts["chattering_ratio"] * float(np.mean(np.asarray(ref.chattering)))
     weights = ObjectiveWeights(
         tracking=opts["w_tracking"], estimation=opts["w_estimation"], effort=opts["w_effort"],
@@ -805,7 +806,7 @@ def run_tuning(path: str | Path, out: str | Path, *, steps: int | None = None,
     save_gains(grad_gains, out / "gains_gradient.json")
     save_gains(cma_gains, out / "gains_cma.json")
 
-    @eqx.filter_jit
+    @eqx.filter_jit(compiler_options=COMPILER_OPTIONS)
     def evaluate(g):
         return batch_metrics(g.apply(base), test, config, weights.settle, opts["segment"], False)
 

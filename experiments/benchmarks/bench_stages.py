@@ -11,6 +11,7 @@ writes JSON. Run from the repository root:
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import statistics
 import time
@@ -33,7 +34,7 @@ def _states(n: int, seed: int = 0):
 
 
 def _timed(fn, carry, steps: int, repeats: int):
-    @jax.jit
+    @functools.partial(jax.jit, compiler_options=hj.COMPILER_OPTIONS)
     def run(c):
         return jax.lax.fori_loop(0, steps, lambda i, c_: fn(i, c_), c)
 
@@ -139,6 +140,35 @@ def stages(n: int):
             lambda cs, ci: sim.control_step(loop, cs, config, ci, i, False, process)[0]
         )(full_cases, c)
 
+    # The Monte Carlo metrics (`case_metrics`): the accumulator update of every step (from
+    # the step's `StepSummary`), and the ground truth of a logged step (its `Signals`, with
+    # y^(k) by nested jvp, from the step's record, then `update_full`), which the study does
+    # once every `metrics.every` steps. Both from the first step of the full loop below.
+    _, summary0, record0 = jax.vmap(lambda cs, ci: sim._step(loop, cs, config, ci, 0, process))(
+        full_cases, carry0
+    )
+    acc0 = jax.vmap(lambda _: hj.MetricsAccumulator.zeros())(jnp.arange(n))
+    settle, band = 1.0, 0.05
+
+    def metrics_update(i, c):
+        t = jnp.asarray(i, jnp.float64) * dt
+
+        def one(a, s):
+            s = eqx.tree_at(lambda s_: s_.tracking_error, s, s.tracking_error + small * a.sum_e2)
+            return a.update(s, t, jnp.asarray(True), settle, band, full=False)
+
+        return jax.vmap(one)(c, summary0)
+
+    def metrics_logged(i, c):
+        t = jnp.asarray(i, jnp.float64) * dt
+
+        def one(a, cs, r):
+            r = eqx.tree_at(lambda r_: r_.x, r, r.x.at[0].add(small * a.sum_dist2[0]))
+            signals = sim._signals(loop, cs, config, i, r)
+            return a.update_full(signals, t, jnp.asarray(True), settle)
+
+        return jax.vmap(one)(c, full_cases, record0)
+
     true_loop = hj.paper_loop(derivative_source="true", inner_state="true")
 
     def step_true(i, c):
@@ -155,6 +185,8 @@ def stages(n: int):
         ("reconstruction", recon, x),
         ("measurement (noise)", measure, x),
         ("reference (once, all cases)", reference, x),
+        ("metrics update (every step)", metrics_update, acc0),
+        ("metrics, logged step (per log)", metrics_logged, acc0),
         ("full step, observer loop", step, carry0),
         ("full step, true-state loop", step_true, carry0),
     ]

@@ -73,7 +73,7 @@ def _sharded_simulate(loop, config, n_devices: int, devices=None):
         mesh = Mesh(np.array((devices or jax.local_devices())[:n_devices]), ("case",))
         spec = PartitionSpec("case")
         run = jax.shard_map(run, mesh=mesh, in_specs=(spec,), out_specs=spec, check_vma=False)
-    return jax.jit(run)
+    return jax.jit(run, compiler_options=hj.COMPILER_OPTIONS)
 
 
 def bench_loop(sizes, duration, repeats, devices=None, label="cpu"):
@@ -165,9 +165,12 @@ def bench_tuning(n_cases, duration, repeats, modes=("forward",)):
             segment=max(1, config.n_steps // 4),
         )  # fmt: skip
         calls = {
-            "exact objective": eqx.filter_jit(lambda g, c, t=tuner: t.exact_loss(g, c)),
+            "exact objective": eqx.filter_jit(
+                lambda g, c, t=tuner: t.exact_loss(g, c), compiler_options=hj.COMPILER_OPTIONS
+            ),
             "value_and_grad": eqx.filter_jit(
-                lambda p_, c, t=tuner: t.value_and_grad(p_, frozen, c)
+                lambda p_, c, t=tuner: t.value_and_grad(p_, frozen, c),
+                compiler_options=hj.COMPILER_OPTIONS,
             ),
         }
         row = {}

@@ -1,0 +1,29 @@
+r"""XLA compiler options of the library's jitted programs.
+
+`COMPILER_OPTIONS` is passed as ``compiler_options`` to every `jax.jit` / `eqx.filter_jit`
+the library runs the closed loop under (`simulate_batch`, the Monte Carlo batch program,
+the tuning objectives), and by the benchmarks. Pass it to your own ``jax.jit`` of
+`simulate` (or of anything that steps the loop) to get the same compiled program:
+
+    jax.jit(jax.vmap(hj.simulate, in_axes=(None, 0, None)),
+            compiler_options=hj.COMPILER_OPTIONS)
+
+The options change how XLA compiles, never what it computes: a test checks that the loop's
+results are bitwise equal with and without them.
+
+- ``xla_cpu_copy_insertion_use_region_analysis``: XLA's copy insertion analyses the live
+  ranges of buffers inside the regions of while loops and conditionals, instead of copying
+  every loop-carried buffer an in-place update touches. XLA's GPU backend does this by
+  default; the CPU backend does not. The plant's RK4 step (diffrax's stage loop, a
+  conditional inside a `while` carrying the 14 stage buffers) then needs far fewer copies:
+  the observer loop at N = 4096 on this project's 2-core reference machine ran 12-15 %
+  faster, compiled in the same time, in three interleaved in-process comparisons
+  (1.24 -> 1.36, 1.35 -> 1.51, 1.16 -> 1.33 M case-steps/s). The option is a CPU option;
+  other backends ignore it.
+"""
+
+from __future__ import annotations
+
+COMPILER_OPTIONS: dict[str, bool] = {"xla_cpu_copy_insertion_use_region_analysis": True}
+"""XLA compiler options for ``jax.jit(..., compiler_options=...)`` (see the module docstring;
+copy it before adding options of your own: the library's jitted programs share it)."""
