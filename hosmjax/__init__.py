@@ -9,7 +9,7 @@ import jax as _jax
 
 _jax.config.update("jax_enable_x64", True)
 
-from ._compile import COMPILER_OPTIONS
+from ._compile import COMPILER_OPTIONS, backend_compiler_options
 from ._controller import (
     ControllerGains,
     inner_loop,
@@ -182,6 +182,7 @@ __all__ = [
     "TunableGains",
     "Tuner",
     "aggregate",
+    "backend_compiler_options",
     "batch_metrics",
     "build_case",
     "case_metrics",

@@ -2,11 +2,11 @@ r"""XLA compiler options of the library's jitted programs.
 
 `COMPILER_OPTIONS` is passed as ``compiler_options`` to every `jax.jit` / `eqx.filter_jit`
 the library runs the closed loop under (`simulate_batch`, the Monte Carlo batch program,
-the tuning objectives), and by the benchmarks. Pass it to your own ``jax.jit`` of
-`simulate` (or of anything that steps the loop) to get the same compiled program:
+the tuning objectives) on the CPU, and by the benchmarks. Pass it to your own ``jax.jit``
+of `simulate` (or of anything that steps the loop) to get the same compiled program:
 
     jax.jit(jax.vmap(hj.simulate, in_axes=(None, 0, None)),
-            compiler_options=hj.COMPILER_OPTIONS)
+            compiler_options=hj.backend_compiler_options())
 
 The options change how XLA compiles, never what it computes: a test checks that the loop's
 results are bitwise equal with and without them.
@@ -18,12 +18,24 @@ results are bitwise equal with and without them.
   conditional inside a `while` carrying the 14 stage buffers) then needs far fewer copies:
   the observer loop at N = 4096 on this project's 2-core reference machine ran 12-15 %
   faster, compiled in the same time, in three interleaved in-process comparisons
-  (1.24 -> 1.36, 1.35 -> 1.51, 1.16 -> 1.33 M case-steps/s). The option is a CPU option;
-  other backends ignore it.
+  (1.24 -> 1.36, 1.35 -> 1.51, 1.16 -> 1.33 M case-steps/s).
+
+These are options of XLA's CPU backend: the library passes them only when JAX's default
+backend is the CPU (`backend_compiler_options`), and compiles with XLA's defaults
+elsewhere.
 """
 
 from __future__ import annotations
 
+import jax
+
 COMPILER_OPTIONS: dict[str, bool] = {"xla_cpu_copy_insertion_use_region_analysis": True}
-"""XLA compiler options for ``jax.jit(..., compiler_options=...)`` (see the module docstring;
-copy it before adding options of your own: the library's jitted programs share it)."""
+"""XLA compiler options (CPU backend) for ``jax.jit(..., compiler_options=...)`` (see the
+module docstring; copy it before adding options of your own: the library's jitted programs
+share it)."""
+
+
+def backend_compiler_options() -> dict[str, bool]:
+    """`COMPILER_OPTIONS` where JAX's default backend is the CPU, else no options (read at
+    call time: JAX's backend is not started at import)."""
+    return COMPILER_OPTIONS if jax.default_backend() == "cpu" else {}

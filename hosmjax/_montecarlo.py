@@ -67,7 +67,7 @@ import xarray as xr
 from jax.sharding import Mesh, PartitionSpec
 from jaxtyping import Array, Float
 
-from ._compile import COMPILER_OPTIONS
+from ._compile import backend_compiler_options
 from ._controller import ControllerGains
 from ._dataset import write_dataset
 from ._disturbances import (
@@ -359,7 +359,7 @@ def _runner(terms: tuple, statics_items: tuple, n_devices: int):
         mesh = Mesh(np.array(jax.local_devices()[:n_devices]), ("case",))
         spec = PartitionSpec("case")
         fn = jax.shard_map(fn, mesh=mesh, in_specs=(spec,), out_specs=spec, check_vma=False)
-    return jax.jit(fn, compiler_options=COMPILER_OPTIONS)
+    return jax.jit(fn, compiler_options=backend_compiler_options())
 
 
 def run_cases(

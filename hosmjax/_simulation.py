@@ -621,8 +621,9 @@ def initial_state(
 
 def simulate(loop: ClosedLoop, case: Case, config: SimulationConfig) -> SimulationResult:
     """Simulate one case (pure; `jax.jit`/`jax.vmap` it, or use `simulate_batch`). Pass
-    ``compiler_options=COMPILER_OPTIONS`` to your `jax.jit` for the program `simulate_batch`
-    compiles (the same results, faster; see `COMPILER_OPTIONS`)."""
+    ``compiler_options=backend_compiler_options()`` to your `jax.jit` for the program
+    `simulate_batch` compiles (the same results, faster on the CPU; see
+    `COMPILER_OPTIONS`)."""
     every = config.log_every
     process = wind_process(case, config)
 
@@ -642,9 +643,12 @@ def simulate(loop: ClosedLoop, case: Case, config: SimulationConfig) -> Simulati
     )
 
 
-@eqx.filter_jit(compiler_options=COMPILER_OPTIONS)
-def _simulate_batch(loop, cases, config, loop_axis):
+def _vmapped_simulate(loop, cases, config, loop_axis):
     return jax.vmap(simulate, in_axes=(loop_axis, 0, None))(loop, cases, config)
+
+
+_simulate_batch_cpu = eqx.filter_jit(_vmapped_simulate, compiler_options=COMPILER_OPTIONS)
+_simulate_batch_other = eqx.filter_jit(_vmapped_simulate)
 
 
 def simulate_batch(
@@ -655,4 +659,5 @@ def simulate_batch(
 ) -> SimulationResult:
     """Simulate a batch of cases (every array leaf of `cases` has a leading batch axis) in
     one jitted, vmapped call. With `batch_loop=True` the design `loop` is batched too."""
-    return _simulate_batch(loop, cases, config, 0 if batch_loop else None)
+    run = _simulate_batch_cpu if jax.default_backend() == "cpu" else _simulate_batch_other
+    return run(loop, cases, config, 0 if batch_loop else None)

@@ -45,7 +45,7 @@ import numpy as np
 import optax
 from jaxtyping import Array, ArrayLike, Float
 
-from ._compile import COMPILER_OPTIONS
+from ._compile import backend_compiler_options
 from ._controller import ControllerGains, poly_from_poles
 from ._observer import HOSMObserver
 from ._simulation import (
@@ -484,7 +484,7 @@ def tune_gradient(
     params, frozen = eqx.partition(gains, mask)
     state = opt.init(params)
 
-    @eqx.filter_jit(compiler_options=COMPILER_OPTIONS)
+    @eqx.filter_jit(compiler_options=backend_compiler_options())
     def grad_step(params, state):
         loss, g = tuner.value_and_grad(params, frozen, train)
         g = jax.tree_util.tree_map(lambda a: jnp.where(jnp.isfinite(a), a, 0.0), g)
@@ -494,7 +494,7 @@ def tune_gradient(
             updates, state = opt.update(g, state, params)
         return eqx.apply_updates(params, updates), state, loss
 
-    exact = eqx.filter_jit(tuner.exact_loss, compiler_options=COMPILER_OPTIONS)
+    exact = eqx.filter_jit(tuner.exact_loss, compiler_options=backend_compiler_options())
 
     history: list[dict] = []
     t0 = time.perf_counter()
@@ -544,7 +544,7 @@ def tune_cma(
     params, frozen = eqx.partition(gains, mask)
     flat, unravel = jax.flatten_util.ravel_pytree(params)
 
-    exact = eqx.filter_jit(tuner.exact_loss, compiler_options=COMPILER_OPTIONS)
+    exact = eqx.filter_jit(tuner.exact_loss, compiler_options=backend_compiler_options())
 
     def to_gains(v):
         return eqx.combine(unravel(jnp.asarray(v)), frozen)
@@ -767,7 +767,7 @@ def run_tuning(path: str | Path, out: str | Path, *, steps: int | None = None,
     limit = 0.0
     if opts["chattering_ratio"] > 0:
         # the soft constraint: at most `chattering_ratio` times the paper gains' chattering
-        metrics = eqx.filter_jit(batch_metrics, compiler_options=COMPILER_OPTIONS)
+        metrics = eqx.filter_jit(batch_metrics, compiler_options=backend_compiler_options())
         ref = metrics(paper.apply(base), train, config, opts["settle"], opts["segment"], False)
         limit = opts["chattering_ratio"] * float(np.mean(np.asarray(ref.chattering)))
     weights = ObjectiveWeights(
@@ -806,7 +806,7 @@ def run_tuning(path: str | Path, out: str | Path, *, steps: int | None = None,
     save_gains(grad_gains, out / "gains_gradient.json")
     save_gains(cma_gains, out / "gains_cma.json")
 
-    @eqx.filter_jit(compiler_options=COMPILER_OPTIONS)
+    @eqx.filter_jit(compiler_options=backend_compiler_options())
     def evaluate(g):
         return batch_metrics(g.apply(base), test, config, weights.settle, opts["segment"], False)
 

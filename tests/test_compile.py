@@ -20,6 +20,7 @@ def test_compiler_options_remove_copies_and_keep_results_bitwise():
         loop_, cases_ = eqx.combine(dynamic, static)
         return jax.vmap(hj.simulate, in_axes=(None, 0, None))(loop_, cases_, config)
 
+    assert hj.backend_compiler_options() == hj.COMPILER_OPTIONS  # the tests run on the CPU
     plain = jax.jit(run).lower(dynamic).compile()
     tuned = jax.jit(run, compiler_options=hj.COMPILER_OPTIONS).lower(dynamic).compile()
 

@@ -34,7 +34,7 @@ def _states(n: int, seed: int = 0):
 
 
 def _timed(fn, carry, steps: int, repeats: int):
-    @functools.partial(jax.jit, compiler_options=hj.COMPILER_OPTIONS)
+    @functools.partial(jax.jit, compiler_options=hj.backend_compiler_options())
     def run(c):
         return jax.lax.fori_loop(0, steps, lambda i, c_: fn(i, c_), c)
 

@@ -73,7 +73,8 @@ def _sharded_simulate(loop, config, n_devices: int, devices=None):
         mesh = Mesh(np.array((devices or jax.local_devices())[:n_devices]), ("case",))
         spec = PartitionSpec("case")
         run = jax.shard_map(run, mesh=mesh, in_specs=(spec,), out_specs=spec, check_vma=False)
-    return jax.jit(run, compiler_options=hj.COMPILER_OPTIONS)
+    on_cpu = (devices or jax.local_devices())[0].platform == "cpu"
+    return jax.jit(run, compiler_options=hj.COMPILER_OPTIONS if on_cpu else {})
 
 
 def bench_loop(sizes, duration, repeats, devices=None, label="cpu"):
@@ -164,13 +165,13 @@ def bench_tuning(n_cases, duration, repeats, modes=("forward",)):
             base=hj.paper_loop(), config=config, weights=hj.ObjectiveWeights(), mode=mode,
             segment=max(1, config.n_steps // 4),
         )  # fmt: skip
+        options = hj.backend_compiler_options()
         calls = {
             "exact objective": eqx.filter_jit(
-                lambda g, c, t=tuner: t.exact_loss(g, c), compiler_options=hj.COMPILER_OPTIONS
+                lambda g, c, t=tuner: t.exact_loss(g, c), compiler_options=options
             ),
             "value_and_grad": eqx.filter_jit(
-                lambda p_, c, t=tuner: t.value_and_grad(p_, frozen, c),
-                compiler_options=hj.COMPILER_OPTIONS,
+                lambda p_, c, t=tuner: t.value_and_grad(p_, frozen, c), compiler_options=options
             ),
         }
         row = {}
