@@ -303,8 +303,7 @@ def case_metrics(
         (carry, acc), (record, alive) = _logged_block(step, c, k0, every)
         # The ground-truth metrics of the block's first step (the logging step).
         signals = _signals(loop, case, config, k0, record)
-        t0 = jnp.asarray(k0, jnp.float64) * config.dt
-        acc = acc.update_full(signals, t0, alive, settle)
+        acc = acc.update_full(signals, signals.t, alive, settle)
         return (carry, acc), signals.tracking_error
 
     c0 = (initial_state(loop, case, process), MetricsAccumulator.zeros())

@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
-from ._compile import COMPILER_OPTIONS
+from ._compile import backend_compiler_options
 from ._controller import ControllerGains, inner_loop, outer_loop
 from ._disturbances import AbstractDisturbance, NoDisturbance
 from ._fastmath import cos
@@ -647,8 +647,6 @@ def _vmapped_simulate(loop, cases, config, loop_axis):
     return jax.vmap(simulate, in_axes=(loop_axis, 0, None))(loop, cases, config)
 
 
-_simulate_batch_cpu = eqx.filter_jit(_vmapped_simulate, compiler_options=COMPILER_OPTIONS)
-_simulate_batch_other = eqx.filter_jit(_vmapped_simulate)
 
 
 def simulate_batch(
@@ -659,5 +657,6 @@ def simulate_batch(
 ) -> SimulationResult:
     """Simulate a batch of cases (every array leaf of `cases` has a leading batch axis) in
     one jitted, vmapped call. With `batch_loop=True` the design `loop` is batched too."""
-    run = _simulate_batch_cpu if jax.default_backend() == "cpu" else _simulate_batch_other
+    # equinox caches the jitted function per (function, options): no retrace between calls
+    run = eqx.filter_jit(_vmapped_simulate, compiler_options=backend_compiler_options())
     return run(loop, cases, config, 0 if batch_loop else None)

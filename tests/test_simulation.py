@@ -144,6 +144,26 @@ def test_second_call_does_not_recompile():
     assert out.trajectory.state.dtype == jnp.float64
 
 
+def test_simulate_batch_second_call_does_not_retrace(monkeypatch):
+    """`simulate_batch` builds its jitted call per call; equinox's cache must serve it."""
+    from hosmjax import _simulation
+
+    traces = []
+    original = _simulation.simulate
+
+    def counted(*args):
+        traces.append(1)
+        return original(*args)
+
+    monkeypatch.setattr(_simulation, "simulate", counted)
+    cfg = hj.SimulationConfig(dt=1e-3, duration=0.03, log_every=15)  # used by no other test
+    loop = hj.paper_loop()
+    hj.simulate_batch(loop=loop, cases=_perturbed_cases(3, seed=1), config=cfg)
+    assert len(traces) == 1
+    hj.simulate_batch(loop=loop, cases=_perturbed_cases(3, seed=2), config=cfg)
+    assert len(traces) == 1
+
+
 @pytest.mark.parametrize(
     "kwargs, field",
     [
