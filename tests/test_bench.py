@@ -24,3 +24,60 @@ def test_bench_quick_writes_the_table(tmp_path):
     assert max(r["n_devices"] for r in data["loop"]) == len(data["meta"]["devices"])
     assert data["lie"]["max_relative_difference"] < 1e-12
     assert data["speedup_vs_numpy"]["ratio"] > 0
+    assert {(r["bound"], r["n_cases"]) for r in data["bounds"]} == {
+        (b, n) for b in ("diffrax RK4, trivial field", "plant step alone") for n in (1, 64)
+    }
+    assert all(r["case_steps_per_s"] > 0 for r in data["bounds"])
+    assert {r["n_cases"] for r in data["loop_vs_bound"]} == {1, 64}
+
+
+def _suite():
+    sys.path.insert(0, str(ROOT / "experiments" / "benchmarks"))
+    import suite
+
+    return suite
+
+
+def test_bound_programs_integrate_what_they_claim():
+    """The benchmark's bounds do the work they are named for: diffrax's RK4 on x' = -x/1000
+    over the horizon (against the exact exponential), and the plant stepped with the input
+    held at zero (against an adaptive diffrax solve of the same model and disturbance)."""
+    import diffrax
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    import hosmjax as hj
+
+    suite = _suite()
+    config = suite._loop_config(0.05)
+    programs = suite.bound_programs(config)
+    assert set(programs) == {"diffrax RK4, trivial field", "plant step alone"}
+    cases = suite.batch_cases(2)
+    # off hover (hover is an equilibrium) and a disturbance acting from t = 0 (the paper's
+    # starts at 10 s), so that every term of the right-hand side is in the check
+    offset = jnp.array([0, 0, 0, 0, 0.2, -0.1, 0.5, -0.3, 0.2, 0.3, -0.2, 0.1, 1.0, 0.5])
+    disturbance = hj.SwitchedSinusoid(
+        amplitude=(2.0, -1.0, 1.5, 0.09, 0.01, 0.2), frequency=30.0, phase=0.3, switch_time=0.0
+    )
+    cases = eqx.tree_at(
+        lambda c: (c.x0, c.disturbance), cases,
+        (cases.x0 + offset, hj.stack_cases([hj.Case(disturbance=disturbance)] * 2).disturbance),
+    )  # fmt: skip
+    x0 = np.asarray(cases.x0)
+    trivial = np.asarray(jax.jit(jax.vmap(programs["diffrax RK4, trivial field"]))(cases))
+    np.testing.assert_allclose(trivial, x0 * np.exp(-1e-3 * 0.05), rtol=1e-15, atol=0)
+
+    plant = np.asarray(jax.jit(jax.vmap(programs["plant step alone"]))(cases))
+    case = jax.tree_util.tree_map(lambda a: a[1], cases)
+    args = hj.PlantArgs(params=case.params, disturbance=case.disturbance, wind=jnp.zeros(3))
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(lambda t, x, a: hj.plant_dynamics(t, x, jnp.zeros(4), a)),
+        diffrax.Dopri8(), t0=0.0, t1=0.05, dt0=1e-3, y0=case.x0, args=args,
+        stepsize_controller=diffrax.PIDController(rtol=1e-13, atol=1e-15),
+    )  # fmt: skip
+    # RK4's error at dt = 1e-3 over 50 steps is 1e-11 here; leaving the disturbance out
+    # would change the velocities by about 0.05 and a step less moves the positions by about 5e-4
+    np.testing.assert_allclose(plant[1], np.asarray(sol.ys[-1]), rtol=0, atol=1e-10)
+    assert np.max(np.abs(plant[1] - x0[1])) > 1e-2  # the plant moved

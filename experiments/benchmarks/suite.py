@@ -4,8 +4,10 @@ Sections (each measured in this process, float64):
 
 1. `loop`: case-steps per second of the full closed loop (observer in the loop, and the
    true-state loop) for N cases, the batch split over every local device (shard_map);
-   compile time (first call minus a warm call) and XLA's peak memory estimate of the
-   compiled program.
+   compile time (tracing, lowering and compiling) and XLA's peak memory estimate of the
+   compiled program. Beside it, two bounds measured the same way (`bound_programs`): the
+   loop's diffrax solver on a trivial right-hand side, and the plant step alone: no loop
+   step can be faster than its own plant step.
 2. `stages`: the per-stage breakdown of one step, each stage in isolation
    (`bench_stages.py`).
 3. `lie`: the AD Lie terms against a closed form of the same terms (the sympy derivation of
@@ -65,9 +67,12 @@ def batch_cases(n: int, seed: int = 0) -> hj.Case:
     return numpy_loop.hosmjax_cases(n, seed)
 
 
-def _sharded_simulate(loop, config, n_devices: int, devices=None):
+def _sharded(run_one, n_devices: int, devices=None):
+    """`run_one(case) -> final state` vmapped over a batch of cases, the batch split over
+    `n_devices` devices (shard_map), jitted with the library's compiler options on the CPU."""
+
     def run(cases):
-        return jax.vmap(lambda c: hj.simulate(loop, c, config).final.x)(cases)
+        return jax.vmap(run_one)(cases)
 
     if n_devices > 1:
         mesh = Mesh(np.array((devices or jax.local_devices())[:n_devices]), ("case",))
@@ -77,9 +82,47 @@ def _sharded_simulate(loop, config, n_devices: int, devices=None):
     return jax.jit(run, compiler_options=hj.COMPILER_OPTIONS if on_cpu else {})
 
 
+def _sharded_simulate(loop, config, n_devices: int, devices=None):
+    return _sharded(lambda c: hj.simulate(loop, c, config).final.x, n_devices, devices)
+
+
+def _measure_program(fn, cases, n_steps: int, repeats: int) -> dict:
+    """Compile `fn` for `cases` (timed), then time `repeats` warm calls."""
+    t0 = time.perf_counter()
+    compiled = fn.lower(cases).compile()
+    compile_s = time.perf_counter() - t0
+    mem = compiled.memory_analysis()
+    peak = (
+        None
+        if mem is None
+        else int(mem.temp_size_in_bytes + mem.argument_size_in_bytes + mem.output_size_in_bytes)
+    )
+    jax.block_until_ready(compiled(cases))
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(compiled(cases))
+        times.append(time.perf_counter() - t0)
+    med = statistics.median(times)
+    rate = cases.x0.shape[0] * n_steps / med
+    return dict(
+        n_steps=n_steps, median_s=med, times_s=times, compile_s=compile_s, peak_bytes=peak,
+        case_steps_per_s=rate, ns_per_case_step=1e9 / rate,
+    )  # fmt: skip
+
+
+def _devices_for(n: int, devices) -> int:
+    """The most devices that split `n` cases evenly."""
+    return max(d for d in range(1, len(devices) + 1) if n % d == 0)
+
+
+def _loop_config(duration: float) -> hj.SimulationConfig:
+    return hj.SimulationConfig(dt=1e-3, duration=duration, log_every=int(round(duration / 1e-3)))
+
+
 def bench_loop(sizes, duration, repeats, devices=None, label="cpu"):
     devices = devices or jax.local_devices()
-    config = hj.SimulationConfig(dt=1e-3, duration=duration, log_every=int(round(duration / 1e-3)))
+    config = _loop_config(duration)
     loops = {
         "observer": hj.paper_loop(),
         "true-state": hj.paper_loop(derivative_source="true", inner_state="true"),
@@ -87,39 +130,80 @@ def bench_loop(sizes, duration, repeats, devices=None, label="cpu"):
     rows = []
     for name, loop in loops.items():
         for n in sizes:
-            nd = max(d for d in range(1, len(devices) + 1) if n % d == 0)
+            nd = _devices_for(n, devices)
             cases = batch_cases(n)
             if label != "cpu":
                 cases = jax.device_put(cases, devices[0])
             fn = _sharded_simulate(loop, config, nd, devices)
-            t0 = time.perf_counter()
-            compiled = fn.lower(cases).compile()
-            compile_s = time.perf_counter() - t0
-            mem = compiled.memory_analysis()
-            peak = (
-                None
-                if mem is None
-                else int(
-                    mem.temp_size_in_bytes + mem.argument_size_in_bytes + mem.output_size_in_bytes
-                )
-            )
-            jax.block_until_ready(compiled(cases))
-            times = []
-            for _ in range(repeats):
-                t0 = time.perf_counter()
-                jax.block_until_ready(compiled(cases))
-                times.append(time.perf_counter() - t0)
-            med = statistics.median(times)
-            rate = n * config.n_steps / med
-            rows.append(dict(
-                device=label, loop=name, n_cases=n, n_devices=nd, n_steps=config.n_steps,
-                median_s=med, times_s=times, compile_s=compile_s, peak_bytes=peak,
-                case_steps_per_s=rate, ns_per_case_step=1e9 / rate,
-            ))  # fmt: skip
+            row = _measure_program(fn, cases, config.n_steps, repeats)
+            rows.append(dict(device=label, loop=name, n_cases=n, n_devices=nd, **row))
+            rate, peak_mib = row["case_steps_per_s"] / 1e6, (row["peak_bytes"] or 0) / 2**20
             print(
-                f"  {label:4s} {name:10s} N={n:6d} ({nd} dev)  {rate / 1e6:7.3f} M case-steps/s"
-                f"  {1e9 / rate:8.0f} ns/case-step  compile {compile_s:5.1f} s"
-                f"  peak {(peak or 0) / 2**20:8.1f} MiB",
+                f"  {label:4s} {name:10s} N={n:6d} ({nd} dev)  {rate:7.3f} M case-steps/s"
+                f"  {row['ns_per_case_step']:8.0f} ns/case-step"
+                f"  compile {row['compile_s']:5.1f} s  peak {peak_mib:8.1f} MiB",
+                flush=True,
+            )
+    return rows
+
+
+def bound_programs(config: hj.SimulationConfig) -> dict:
+    r"""What bounds the loop's throughput from above, whatever the controller and observer
+    cost: `name -> run_one(case) -> final state`, each stepped `config.n_steps` times.
+
+    - `"diffrax RK4, trivial field"`: the loop's solver (`config.solver`, diffrax) on the
+      14-component state tuple with $x' = -10^{-3} x$: diffrax's stage machinery with an
+      almost free right-hand side.
+    - `"plant step alone"`: `hj.plant_step` of the case's true model and disturbance with
+      the input held at zero: the plant part of every loop step (four right-hand sides,
+      the disturbance inside them) and nothing else.
+    """
+    import diffrax
+    import jax.numpy as jnp
+
+    solver, dt, steps = config.solver, config.dt, config.n_steps
+    trivial = diffrax.ODETerm(lambda t, xs, args: tuple(-1e-3 * x for x in xs))
+
+    def machinery(case):
+        def body(x, k):
+            t = jnp.asarray(k, jnp.float64) * dt
+            xs = tuple(x[i] for i in range(x.shape[0]))
+            state = solver.init(trivial, t, t + dt, xs, None)
+            xs = solver.step(trivial, t, t + dt, xs, None, state, made_jump=False)[0]
+            return jnp.stack(xs), None
+
+        return jax.lax.scan(body, case.x0, jnp.arange(steps))[0]
+
+    def plant(case):
+        args = hj.PlantArgs(params=case.params, disturbance=case.disturbance, wind=jnp.zeros(3))
+        u = jnp.zeros(4)
+
+        def body(x, k):
+            t = jnp.asarray(k, jnp.float64) * dt
+            return hj.plant_step(solver, x, u, t, dt, args, config.substeps), None
+
+        return jax.lax.scan(body, case.x0, jnp.arange(steps))[0]
+
+    return {"diffrax RK4, trivial field": machinery, "plant step alone": plant}
+
+
+def bench_bounds(sizes, duration, repeats, devices=None, label="cpu"):
+    """Throughput of `bound_programs` for N cases, split over the devices as the loop is."""
+    devices = devices or jax.local_devices()
+    config = _loop_config(duration)
+    rows = []
+    for name, run_one in bound_programs(config).items():
+        for n in sizes:
+            nd = _devices_for(n, devices)
+            cases = batch_cases(n)
+            if label != "cpu":
+                cases = jax.device_put(cases, devices[0])
+            row = _measure_program(_sharded(run_one, nd, devices), cases, config.n_steps, repeats)
+            rows.append(dict(device=label, bound=name, n_cases=n, n_devices=nd, **row))
+            print(
+                f"  {label:4s} {name:27s} N={n:6d} ({nd} dev)"
+                f"  {row['case_steps_per_s'] / 1e6:7.3f} M case-steps/s"
+                f"  {row['ns_per_case_step']:8.0f} ns/case-step",
                 flush=True,
             )
     return rows
@@ -205,6 +289,19 @@ def bench_numpy(sizes, steps, repeats):
     return rows
 
 
+def _loop_vs_bound(loop_rows, bound_rows) -> list[dict]:
+    """The observer loop's throughput as a fraction of the plant-step bound at each N."""
+    plant = {r["n_cases"]: r for r in bound_rows if r["bound"] == "plant step alone"}
+    out = []
+    for r in loop_rows:
+        if r["loop"] == "observer" and r["n_cases"] in plant:
+            frac = r["case_steps_per_s"] / plant[r["n_cases"]]["case_steps_per_s"]
+            out.append(dict(n_cases=r["n_cases"], fraction_of_plant_bound=frac))
+            print(f"  observer loop, N={r['n_cases']}: {frac:.2f} of the plant-step bound",
+                  flush=True)  # fmt: skip
+    return out
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--sizes", type=int, nargs="+", default=[1, 64, 1024, 4096, 16384])
@@ -240,6 +337,12 @@ def main(argv=None) -> int:
         )
         if gpus:
             results["loop_gpu"] = bench_loop(a.sizes, a.duration, a.repeats, gpus, label="gpu")
+        print("bounds (what the loop cannot exceed, whatever the controller and observer cost):",
+              flush=True)  # fmt: skip
+        results["bounds"] = bench_bounds(a.sizes, a.duration, a.repeats)
+        if gpus:
+            results["bounds_gpu"] = bench_bounds(a.sizes, a.duration, a.repeats, gpus, "gpu")
+        results["loop_vs_bound"] = _loop_vs_bound(results["loop"], results["bounds"])
     if "stages" in a.sections:
         print(f"stages (N = {n_stage}, one device):", flush=True)
         results["stages"] = bench_stage_breakdown(n_stage, 10 if a.quick else 50, a.repeats)
