@@ -111,6 +111,18 @@ def trajectory_dataset(
             tr.inner_state, ct + ("state",), "see state_units", "state used by the inner loop"
         ),
         "status": var(tr.status.astype(np.int32), ct, "1", "case status code"),
+        **{
+            f"{name}_{end}": var(
+                getattr(tr, f"{name}_{end}"), ct + (axis,), units,
+                f"{end}imum of {name.replace('_', ' ')} over the logging block from this "
+                "sample on (every sampling step)",
+            )  # fmt: skip
+            for name, axis, units in (
+                ("rotor_forces", "rotor", "N"),
+                ("disturbance_estimate", "output", TOP_UNITS),
+            )
+            for end in ("min", "max")
+        },
         "final_status": var(status.astype(np.int32), ("case",), "1", "final status code"),
         "fail_time": var(fail_time, ("case",), "s", "time of failure (inf: none)"),
     }

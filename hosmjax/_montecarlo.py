@@ -300,7 +300,7 @@ def case_metrics(
 
     def block(c, i):
         k0 = i * every
-        (carry, acc), (record, alive) = _logged_block(step, c, k0, every)
+        (carry, acc), (record, alive), _ = _logged_block(step, c, k0, every)
         # The ground-truth metrics of the block's first step (the logging step).
         signals = _signals(loop, case, config, k0, record)
         acc = acc.update_full(signals, signals.t, alive, settle)

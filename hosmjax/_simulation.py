@@ -328,7 +328,14 @@ class Signals(eqx.Module):
       `controls` $(u_1 = \zeta, u_2, u_3, u_4)$; `rotor_forces` $F_{1..4}$ [N];
     - `injections` raw $(z_4^{x,y,z}, z_6)$; `disturbance_estimate` $\hat\xi$ (4);
       `lumped_disturbance` $\xi_d = y^{(r)} - v$ (4);
-    - `inner_state` the state the inner loop used (14); `status` of the case.
+    - `inner_state` the state the inner loop used (14); `status` of the case;
+    - `rotor_forces_min`, `rotor_forces_max`, `disturbance_estimate_min`,
+      `disturbance_estimate_max`: the extremes of those two signals over every step of the
+      logging block that starts at this sample ($t_k, \dots, t_{k + \text{log\_every} - 1}$).
+      Both chatter at the sampling rate (about 250 Hz in the paper's loop), so a trace of the
+      logged samples alone is a stroboscopic view of the chattering: its spread grows and
+      shrinks with the phase of the chattering at the logging instants, while the chattering
+      itself does not change. The block extremes bound every sample.
     """
 
     t: Float[Array, ""]
@@ -346,6 +353,10 @@ class Signals(eqx.Module):
     lumped_disturbance: Float[Array, "4"]
     inner_state: Float[Array, "14"]
     status: Int[Array, ""]
+    rotor_forces_min: Float[Array, "4"]
+    rotor_forces_max: Float[Array, "4"]
+    disturbance_estimate_min: Float[Array, "4"]
+    disturbance_estimate_max: Float[Array, "4"]
 
 
 class StepSummary(eqx.Module):
@@ -546,14 +557,27 @@ def _inner_state(loop: ClosedLoop, x, y_est):
     return reconstruct_state(y_est[:3, :4], y_est[3, :2], x[12], x[13], loop.nominal)
 
 
-def _signals(loop: ClosedLoop, case: Case, config: SimulationConfig, k, rec: _StepRecord):
-    """The `Signals` at $t_k$ of the step recorded in `rec`."""
+def _fast_signals(case: Case, rec: _StepRecord):
+    """The signals of a step whose block extremes `Signals` carries: rotor forces and
+    disturbance estimate."""
+    return _controls_and_forces(rec.x, rec.inputs, case.params)[1], rec.disturbance_estimate
+
+
+def _signals(
+    loop: ClosedLoop, case: Case, config: SimulationConfig, k, rec: _StepRecord, extremes=None
+):
+    """The `Signals` at $t_k$ of the step recorded in `rec`; `extremes` = `(low, high)` of
+    `_fast_signals` over the logging block (None: those of the step itself)."""
     t = jnp.asarray(k, jnp.float64) * config.dt
     x, ubar = rec.x, rec.inputs
     yd = loop.reference.derivatives(t, 4)
     args = PlantArgs(params=case.params, disturbance=case.disturbance, wind=rec.wind)
     true_der = true_output_derivatives(t, x, ubar, args)
     controls, forces = _controls_and_forces(x, ubar, case.params)
+    if extremes is None:
+        own = (forces, rec.disturbance_estimate)
+        extremes = (own, own)
+    (forces_lo, dist_lo), (forces_hi, dist_hi) = extremes
     return Signals(
         t=t,
         state=x,
@@ -572,24 +596,45 @@ def _signals(loop: ClosedLoop, case: Case, config: SimulationConfig, k, rec: _St
         # array in the record would make every step materialize it
         inner_state=_inner_state(loop, x, rec.estimates)[0],
         status=rec.status,
+        rotor_forces_min=forces_lo,
+        rotor_forces_max=forces_hi,
+        disturbance_estimate_min=dist_lo,
+        disturbance_estimate_max=dist_hi,
     )
 
 
-def _logged_block(step, carry, k0, every: int):
+def _logged_block(step, carry, k0, every: int, fast=None):
     r"""Steps $k_0, \dots, k_0 + $ `every` $- 1$ of `step(carry, k) -> (carry, record)` in one
     `lax.scan`, keeping the record of step $k_0$ (selected with `where`). The logging step is
-    the same code as the others, so the loop compiles one step; returns `(carry, record)`."""
+    the same code as the others, so the loop compiles one step.
+
+    Returns `(carry, record, extremes)`: with `fast` (a function of a record returning a
+    pytree of arrays), `extremes = (low, high)` are their elementwise minimum and maximum
+    over the block's steps; without it, None."""
 
     def inner(c, k):
-        c_, held = c
+        c_, held, ext = c
         c_, rec = step(c_, k)
         held = jax.tree_util.tree_map(lambda a, b: jnp.where(k == k0, a, b), rec, held)
-        return (c_, held), None
+        if fast is not None:
+            v = fast(rec)
+            ext = (
+                jax.tree_util.tree_map(jnp.minimum, ext[0], v),
+                jax.tree_util.tree_map(jnp.maximum, ext[1], v),
+            )
+        return (c_, held, ext), None
 
     shapes = jax.eval_shape(lambda c: step(c, k0)[1], carry)
     held0 = jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), shapes)
-    (carry, held), _ = jax.lax.scan(inner, (carry, held0), k0 + jnp.arange(every))
-    return carry, held
+    ext0 = None
+    if fast is not None:
+        fast_shapes = jax.eval_shape(fast, shapes)
+        ext0 = (
+            jax.tree_util.tree_map(lambda a: jnp.full(a.shape, jnp.inf, a.dtype), fast_shapes),
+            jax.tree_util.tree_map(lambda a: jnp.full(a.shape, -jnp.inf, a.dtype), fast_shapes),
+        )
+    (carry, held, ext), _ = jax.lax.scan(inner, (carry, held0, ext0), k0 + jnp.arange(every))
+    return carry, held, ext
 
 
 def wind_process(case: Case, config: SimulationConfig) -> DiscreteDryden | None:
@@ -633,8 +678,10 @@ def simulate(loop: ClosedLoop, case: Case, config: SimulationConfig) -> Simulati
 
     def block(carry, i):
         k0 = i * every
-        carry, record = _logged_block(step, carry, k0, every)
-        return carry, _signals(loop, case, config, k0, record)
+        carry, record, extremes = _logged_block(
+            step, carry, k0, every, fast=lambda rec: _fast_signals(case, rec)
+        )
+        return carry, _signals(loop, case, config, k0, record, extremes)
 
     carry0 = initial_state(loop, case, process)
     final, traj = jax.lax.scan(block, carry0, jnp.arange(config.n_logs))

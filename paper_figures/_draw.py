@@ -33,6 +33,13 @@ plt.rcParams.update(
     }
 )
 
+# The chattering signals' extremes over every sampling step of each logging block
+# (`hosmjax.Signals`): the bands of Figs. 10-13 are drawn from them, not from the logged
+# samples, which see the 250 Hz chattering stroboscopically at the 100 Hz logging rate.
+_EXTREMES = {
+    name: (f"{name}_min", f"{name}_max") for name in ("rotor_forces", "disturbance_estimate")
+}
+
 # Which cases and variables each figure needs (the figure's dataset keeps only these).
 FIGURE_DATA = {
     "fig03": (["a-literal"], ["reference", "true_state"]),
@@ -42,10 +49,16 @@ FIGURE_DATA = {
     "fig07": (["a-literal"], ["estimate", "true_derivative"]),
     "fig08": (["b-literal", "b-delayed"], ["reference", "true_state", "tracking_error"]),
     "fig09": (["b-literal", "b-delayed"], ["tracking_error"]),
-    "fig10": (["b-literal", "b-delayed"], ["rotor_forces"]),
-    "fig11": (["b-literal", "b-delayed"], ["disturbance_estimate", "lumped_disturbance"]),
-    "fig12": (["c-literal", "c-delayed"], ["rotor_forces"]),
-    "fig13": (["c-literal", "c-delayed"], ["disturbance_estimate", "lumped_disturbance"]),
+    "fig10": (["b-literal", "b-delayed"], ["rotor_forces", *_EXTREMES["rotor_forces"]]),
+    "fig11": (
+        ["b-literal", "b-delayed"],
+        ["disturbance_estimate", *_EXTREMES["disturbance_estimate"], "lumped_disturbance"],
+    ),
+    "fig12": (["c-literal", "c-delayed"], ["rotor_forces", *_EXTREMES["rotor_forces"]]),
+    "fig13": (
+        ["c-literal", "c-delayed"],
+        ["disturbance_estimate", *_EXTREMES["disturbance_estimate"], "lumped_disturbance"],
+    ),
 }
 CAPTIONS = {
     "fig03": "Fig. 3: reference trajectories",
@@ -74,18 +87,33 @@ def _thin(n, max_points=1500):
     return slice(None, None, max(1, int(np.ceil(n / max_points))))
 
 
-def _envelope(ax, t, y, color, label=None, bins=700, lw=0.6):
-    """Draw a possibly chattering trace as its min-max band per bin plus the bin mean (so
-    chattering stays visible without drawing every sample)."""
+def _extremes(ds, name, **sel):
+    """The block extremes `(low, high)` of variable `name` (see `_EXTREMES`), selected."""
+    missing = [v for v in _EXTREMES[name] if v not in ds]
+    if missing:
+        raise ValueError(
+            f"the figure dataset lacks {', '.join(missing)} (the extremes of {name} over "
+            "every sampling step); it was written by an older version: simulate again "
+            "(without --redraw)"
+        )
+    return tuple(ds[v].sel(**sel).values for v in _EXTREMES[name])
+
+
+def _envelope(ax, t, y, color, low, high, label=None, bins=700, lw=0.6):
+    """Draw a chattering signal as a band from the extremes over every sampling step
+    (`low`, `high`: per logged sample, the minimum and maximum over its logging block),
+    binned, plus the bin mean of the logged samples `y`."""
     n = t.size
     if n <= 2 * bins:
+        ax.fill_between(t, low, high, color=color, alpha=0.3, lw=0)
         ax.plot(t, y, color=color, lw=lw, label=label)
         return
     edges = np.linspace(0, n, bins + 1).astype(int)
-    tb = np.array([t[a:b].mean() for a, b in zip(edges[:-1], edges[1:], strict=True)])
-    lo = np.array([y[a:b].min() for a, b in zip(edges[:-1], edges[1:], strict=True)])
-    hi = np.array([y[a:b].max() for a, b in zip(edges[:-1], edges[1:], strict=True)])
-    mu = np.array([y[a:b].mean() for a, b in zip(edges[:-1], edges[1:], strict=True)])
+    spans = list(zip(edges[:-1], edges[1:], strict=True))
+    tb = np.array([t[a:b].mean() for a, b in spans])
+    lo = np.array([low[a:b].min() for a, b in spans])
+    hi = np.array([high[a:b].max() for a, b in spans])
+    mu = np.array([y[a:b].mean() for a, b in spans])
     ax.fill_between(tb, lo, hi, color=color, alpha=0.3, lw=0)
     ax.plot(tb, mu, color=color, lw=lw, label=label)
 
@@ -244,11 +272,13 @@ def _fig_forces(ds, name):
         for i, r in enumerate(ds.rotor.values):
             ax = axes[i, j]
             f = ds.rotor_forces.sel(case=case, rotor=r).values
-            _envelope(ax, t, f, f"C{i}", label="bin mean (band: min-max)")
+            f_lo, f_hi = _extremes(ds, "rotor_forces", case=case, rotor=r)
+            _envelope(ax, t, f, f"C{i}", f_lo, f_hi, label="bin mean (band: min-max, every step)")
             if j == len(ds.case.values) - 1:  # rows share y: one range over every column
                 late = t >= clip
-                both = ds.rotor_forces.sel(rotor=r).values[:, late]
-                lo, hi = np.percentile(both, [0.5, 99.5])
+                all_lo, all_hi = _extremes(ds, "rotor_forces", rotor=r)
+                lo = np.percentile(all_lo[:, late], 0.5)
+                hi = np.percentile(all_hi[:, late], 99.5)
                 pad = 0.1 * (hi - lo) + 0.05
                 ax.set_ylim(lo - pad, hi + pad)
             if j == 0:
@@ -258,8 +288,11 @@ def _fig_forces(ds, name):
             if i == 0 and t[-1] > 30:
                 ins = ax.inset_axes([0.55, 0.08, 0.4, 0.35])
                 z = (t >= 30) & (t <= 30.5)
+                ins.fill_between(t[z], f_lo[z], f_hi[z], step="post", color=f"C{i}", alpha=0.3,
+                                 lw=0)  # fmt: skip
                 ins.plot(t[z], f[z], f"C{i}.-", ms=1.5, lw=0.5)
-                ins.set_title("zoom 30-30.5 s, every logged sample", fontsize=5, pad=1)
+                ins.set_title("30-30.5 s: logged samples,\nband: min-max of the next 10 steps",
+                              fontsize=5, pad=1)  # fmt: skip
                 ins.tick_params(labelsize=5)
                 ins.set_xticks([30.0, 30.25, 30.5])
         axes[-1, j].set_xlabel("time [s]")
@@ -288,12 +321,15 @@ def _fig_dist(ds, name):
         for i, o in enumerate(ds.output.values):
             ax = axes[i, j]
             est = ds.disturbance_estimate.sel(case=case, output=o).values
+            est_lo, est_hi = _extremes(ds, "disturbance_estimate", case=case, output=o)
             tru = ds.lumped_disturbance.sel(case=case, output=o).values
-            _envelope(ax, t, est, "C0", label=r"estimate $z_f$ (band: min-max)")
+            _envelope(ax, t, est, "C0", est_lo, est_hi,
+                      label=r"estimate $z_f$ (band: min-max, every step)")  # fmt: skip
             ax.plot(t[s], tru[s], "k", lw=0.8, label=r"lumped $\xi_d = y^{(r)} - v$")
             # scale to the signal after the initial transient (the first seconds reach +-4)
             late = t >= clip
-            lim = 1.15 * max(np.abs(tru[late]).max(), np.percentile(np.abs(est[late]), 99.5))
+            spread = np.maximum(np.abs(est_lo[late]), np.abs(est_hi[late]))
+            lim = 1.15 * max(np.abs(tru[late]).max(), np.percentile(spread, 99.5))
             ax.set_ylim(-lim, lim)
             if j == 0:
                 ax.set_ylabel(rf"$\xi_{{{i + 1}}}$ ({OUT_LAB[o]}) [{DIST_UNIT[o]}]")

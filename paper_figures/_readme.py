@@ -15,9 +15,11 @@ FIGURE_NOTES = {
     "fig07": "the same for $z_0$.",
     "fig08": "missing from the extraction; $\\psi$ under (b) is the natural reading.",
     "fig09": "left: literal switch-on (the paper's default); right: delayed.",
-    "fig10": "chattering drawn as a min-max band per bin; inset: every logged sample.",
+    "fig10": "chattering drawn as a band per bin from the minimum and maximum over every "
+    "sampling step (the samples logged every 10 ms see the 250 Hz chattering "
+    "stroboscopically); inset: the logged samples and the band of the 10 steps after each.",
     "fig11": "estimate (filtered injections) against the lumped ground truth "
-    "$\\xi_d = y^{(r)} - v$.",
+    "$\\xi_d = y^{(r)} - v$; the band as in Fig. 10.",
     "fig12": "as Fig. 10, under (c).",
     "fig13": "as Fig. 11, under (c).",
 }

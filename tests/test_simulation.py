@@ -255,20 +255,37 @@ def test_plant_step_converges_at_fourth_order():
 
 def test_logged_samples_equal_control_step_with_log():
     """`simulate` logs the first step of each block from the record kept in its scan; the
-    samples equal `control_step(..., log=True)` stepped one at a time."""
+    samples equal `control_step(..., log=True)` stepped one at a time, and the block extremes
+    are the minimum and maximum of every step's rotor forces and disturbance estimate."""
     loop = hj.paper_loop()
     case = hj.paper_case("b")
     cfg = hj.SimulationConfig(dt=1e-3, duration=0.04, log_every=5)
     traj = jax.jit(lambda c: hj.simulate(loop, c, cfg))(case).trajectory
     step = jax.jit(lambda c, k, log: hj.control_step(loop, case, cfg, c, k, log), static_argnums=2)
     carry = hj.initial_state(loop, case)
+    extremes = ("rotor_forces_min", "rotor_forces_max",
+                "disturbance_estimate_min", "disturbance_estimate_max")  # fmt: skip
+    block = {"rotor_forces": [], "disturbance_estimate": []}
     for k in range(cfg.n_steps):
+        block["disturbance_estimate"].append(np.asarray(carry.observer.filtered))
         if k % cfg.log_every == 0:
             carry, sig = step(carry, k, True)
             i = k // cfg.log_every
             for name in type(sig).__dataclass_fields__:
+                if name in extremes:
+                    continue
                 want = getattr(sig, name)
                 got = getattr(traj, name)[i]
                 np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12, err_msg=name)
         else:
-            carry = step(carry, k, False)[0]
+            carry, sig = step(carry, k, False)
+        block["rotor_forces"].append(np.asarray(sig.rotor_forces))
+        if k % cfg.log_every == cfg.log_every - 1:
+            i = k // cfg.log_every
+            for name, values in block.items():
+                v = np.stack(values)
+                lo, hi = getattr(traj, f"{name}_min")[i], getattr(traj, f"{name}_max")[i]
+                np.testing.assert_allclose(lo, v.min(0), rtol=1e-12, atol=1e-12, err_msg=name)
+                np.testing.assert_allclose(hi, v.max(0), rtol=1e-12, atol=1e-12, err_msg=name)
+                assert np.all(np.ptp(v, axis=0) > 0), name  # the signals move within a block
+            block = {name: [] for name in block}
