@@ -15,7 +15,13 @@ $T_s$:
   $j = 0..3$ (yaw: $j \le 1$, NaN above) and `disturbance_rms[o]`
   $= \mathrm{RMS}_{k\in W_d} (\hat\xi_o - \xi_{d,o})$, on the decimated instants
   $W_d = \{k \in W: k \equiv 0 \bmod \text{every}\}$ (their ground truth, by nested `jvp`,
-  is the expensive part of a step);
+  is the expensive part of a step). These are RMS values over the decimated instants, not
+  over every step: the observer chatters at a few sampling periods (about 250 Hz in the
+  paper's loop), and where that chattering locks its phase to the decimation, the two
+  differ. Measured on the paper's noise-free case (a) over 2-4 s, from every step: the
+  decimated RMS of the position and derivative errors is within 6 % of the full-rate one
+  for every offset of the decimation, but that of the yaw channel of the disturbance
+  estimate is 0.014 to 1.41 times it. Use `every = 1` where a full-rate figure matters;
 - `peak_tilt` $= \max_k \max(|\theta_k|, |\phi_k|)$ (whole horizon);
 - `rotor_force_max[i]`, `rotor_force_min[i]` $= \max_k / \min_k F_{i,k}$ and
   `rotor_force_tv[i]` $= \sum_{k \ge 1} |F_{i,k} - F_{i,k-1}|$ over every step;
