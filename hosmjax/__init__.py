@@ -40,7 +40,7 @@ from ._lie import (
     quadrotor_lie_derivatives,
     relative_degree,
 )
-from ._metrics import MetricsAccumulator, summary_table, wilson_interval
+from ._metrics import MetricsAccumulator, decimated_steps, summary_table, wilson_interval
 from ._model import (
     DISTURBANCE_NAMES,
     INPUT_NAMES,
@@ -188,6 +188,7 @@ __all__ = [
     "case_metrics",
     "control_step",
     "controls_from_rotor_forces",
+    "decimated_steps",
     "decoupling_terms",
     "describe",
     "differentiate",

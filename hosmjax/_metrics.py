@@ -14,14 +14,15 @@ $T_s$:
 - `estimation_rms[o, j]` $= \mathrm{RMS}_{k \in W_d} (\hat y^{(j)}_o - y^{(j)}_o)$ for orders
   $j = 0..3$ (yaw: $j \le 1$, NaN above) and `disturbance_rms[o]`
   $= \mathrm{RMS}_{k\in W_d} (\hat\xi_o - \xi_{d,o})$, on the decimated instants
-  $W_d = \{k \in W: k \equiv 0 \bmod \text{every}\}$ (their ground truth, by nested `jvp`,
-  is the expensive part of a step). These are RMS values over the decimated instants, not
-  over every step: the observer chatters at a few sampling periods (about 250 Hz in the
-  paper's loop), and where that chattering locks its phase to the decimation, the two
-  differ. Measured on the paper's noise-free case (a) over 2-4 s, from every step: the
-  decimated RMS of the position and derivative errors is within 6 % of the full-rate one
-  for every offset of the decimation, but that of the yaw channel of the disturbance
-  estimate is 0.014 to 1.41 times it. Use `every = 1` where a full-rate figure matters;
+  $W_d = W \cap$ `decimated_steps(n_logs, every)`: one instant per block of `every` steps,
+  at an offset in the block drawn uniformly and once for all (the same instants for every
+  case and study). Their ground truth, by nested `jvp`, is the expensive part of a step.
+  The offsets are random so that the decimated RMS estimates the full-rate one whatever the
+  period of the observer's chattering (about 250 Hz, a few sampling periods, in the
+  paper's loop): at a fixed offset, a chattering that locks its phase to the decimation is
+  seen at the same phase in every block. Measured on the paper's noise-free case (a) over
+  2-4 s: at each fixed offset the RMS of the yaw channel of the disturbance estimate error
+  is 0.014 to 1.41 times the full-rate one (the position and derivative errors within 6 %);
 - `peak_tilt` $= \max_k \max(|\theta_k|, |\phi_k|)$ (whole horizon);
 - `rotor_force_max[i]`, `rotor_force_min[i]` $= \max_k / \min_k F_{i,k}$ and
   `rotor_force_tv[i]` $= \sum_{k \ge 1} |F_{i,k} - F_{i,k-1}|$ over every step;
@@ -40,6 +41,29 @@ import numpy as np
 from jaxtyping import Array, Bool, Float
 
 from ._model import OUTPUT_NAMES
+
+
+def decimated_steps(n_logs: int, every: int) -> np.ndarray:
+    r"""The steps $k_i = i \cdot \text{every} + o_i$, $i = 0 \dots$ `n_logs` $- 1$, at which
+    the Monte Carlo metrics take their ground truth: one step per block of `every`, the
+    offset $o_i \in \{0, \dots, \text{every} - 1\}$ of block $i$ from a fixed integer hash
+    of $i$ (splitmix64's finalizer, modulo `every`), the same on every machine and version.
+
+    Stratified random sampling: each step of a block is drawn with probability
+    1 / `every`, so a mean over the drawn steps estimates the mean over every step whatever
+    the signal's period, where a fixed offset aliases a signal whose period divides a
+    multiple of `every`."""
+    if every < 1 or n_logs < 0:
+        raise ValueError(f"every must be >= 1 and n_logs >= 0; got every={every}, n_logs={n_logs}")
+    i = np.arange(n_logs, dtype=np.uint64)
+    with np.errstate(over="ignore"):
+        h = (i + np.uint64(1)) * np.uint64(0x9E3779B97F4A7C15)
+        h ^= h >> np.uint64(30)
+        h *= np.uint64(0xBF58476D1CE4E5B9)
+        h ^= h >> np.uint64(27)
+        h *= np.uint64(0x94D049BB133111EB)
+        h ^= h >> np.uint64(31)
+    return np.arange(n_logs, dtype=np.int64) * every + (h % np.uint64(every)).astype(np.int64)
 
 SCALAR_METRICS = (
     "tracking_rms_position",

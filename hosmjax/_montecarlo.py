@@ -77,7 +77,7 @@ from ._disturbances import (
     SumDisturbance,
     SwitchedSinusoid,
 )
-from ._metrics import METRIC_DIMS, METRIC_UNITS, MetricsAccumulator
+from ._metrics import METRIC_DIMS, METRIC_UNITS, MetricsAccumulator, decimated_steps
 from ._model import DISTURBANCE_NAMES, OUTPUT_NAMES, QuadrotorParams, hover_state
 from ._observer import HOSMObserver
 from ._references import SmoothReference
@@ -280,34 +280,40 @@ def case_metrics(
     r"""Simulate one case with the metrics accumulated in the scan carry.
 
     Outer scan over blocks of ``every`` steps: every step's `StepSummary` (tracking error,
-    rotor forces, tilt) feeds the per-step metrics; the block's first step is also logged
-    (its `Signals`, with the ground truth $y^{(k)}$ by nested `jvp` and $\xi_d$, built after
-    the block from the step's record) for the estimation and disturbance-estimate errors.
-    Returns the metrics and the tracking error at every block start."""
+    rotor forces, tilt) feeds the per-step metrics; one step of each block, drawn by
+    `decimated_steps`, is also logged (its `Signals`, with the ground truth $y^{(k)}$ by
+    nested `jvp` and $\xi_d$, built after the block from the step's record) for the
+    estimation and disturbance-estimate errors. Returns the metrics and the tracking error
+    at every block start."""
     config = group_config(statics)
     every = config.log_every
     settle = float(statics["metrics.settle_time"])
     band = float(statics["metrics.settling_band"])
     process = wind_process(case, config)
 
-    def step(c, k):
-        carry, acc = c
+    def step(c, k, k0):
+        carry, acc, e_start = c
         alive = carry.status == STATUS_OK
         t = jnp.asarray(k, jnp.float64) * config.dt
         carry, summary, record = _step(loop, case, config, carry, k, process)
         acc = acc.update(summary, t, alive, settle, band, full=False)
-        return (carry, acc), (record, alive)
+        e_start = jnp.where(k == k0, summary.tracking_error, e_start)  # the trace: block starts
+        return (carry, acc, e_start), (record, alive)
 
-    def block(c, i):
+    def block(c, xs):
+        i, k_gt = xs
         k0 = i * every
-        (carry, acc), (record, alive), _ = _logged_block(step, c, k0, every)
-        # The ground-truth metrics of the block's first step (the logging step).
-        signals = _signals(loop, case, config, k0, record)
+        (carry, acc, e_start), (record, alive), _ = _logged_block(
+            lambda c_, k: step(c_, k, k0), (*c, jnp.zeros(4)), k0, every, hold=k_gt
+        )
+        # The ground-truth metrics of the block's drawn step (`decimated_steps`).
+        signals = _signals(loop, case, config, k_gt, record)
         acc = acc.update_full(signals, signals.t, alive, settle)
-        return (carry, acc), signals.tracking_error
+        return (carry, acc), e_start
 
     c0 = (initial_state(loop, case, process), MetricsAccumulator.zeros())
-    (final, acc), trace = jax.lax.scan(block, c0, jnp.arange(config.n_logs))
+    steps = jnp.asarray(decimated_steps(config.n_logs, every))
+    (final, acc), trace = jax.lax.scan(block, c0, (jnp.arange(config.n_logs), steps))
     return acc.finalize(final.status, final.fail_time, config.dt), trace
 
 

@@ -603,10 +603,10 @@ def _signals(
     )
 
 
-def _logged_block(step, carry, k0, every: int, fast=None):
+def _logged_block(step, carry, k0, every: int, fast=None, hold=None):
     r"""Steps $k_0, \dots, k_0 + $ `every` $- 1$ of `step(carry, k) -> (carry, record)` in one
-    `lax.scan`, keeping the record of step $k_0$ (selected with `where`). The logging step is
-    the same code as the others, so the loop compiles one step.
+    `lax.scan`, keeping the record of step `hold` (default $k_0$; selected with `where`). The
+    logging step is the same code as the others, so the loop compiles one step.
 
     Returns `(carry, record, extremes)`: with `fast` (a function of a record returning a
     pytree of arrays), `extremes = (low, high)` are their elementwise minimum and maximum
@@ -615,7 +615,7 @@ def _logged_block(step, carry, k0, every: int, fast=None):
     def inner(c, k):
         c_, held, ext = c
         c_, rec = step(c_, k)
-        held = jax.tree_util.tree_map(lambda a, b: jnp.where(k == k0, a, b), rec, held)
+        held = jax.tree_util.tree_map(lambda a, b: jnp.where(k == k_hold, a, b), rec, held)
         if fast is not None:
             v = fast(rec)
             ext = (
@@ -624,6 +624,7 @@ def _logged_block(step, carry, k0, every: int, fast=None):
             )
         return (c_, held, ext), None
 
+    k_hold = k0 if hold is None else hold
     shapes = jax.eval_shape(lambda c: step(c, k0)[1], carry)
     held0 = jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), shapes)
     ext0 = None

@@ -173,7 +173,7 @@ def _check_against_trajectory(ds, study, idx, gains=None):
             m.rotor_force_tv.values, np.abs(np.diff(f, axis=0)).sum(0), rtol=1e-9
         )
         np.testing.assert_allclose(m.rotor_force_max.values, f.max(0), rtol=1e-10)
-        dec = win & (np.arange(t.size) % 5 == 0)
+        dec = win & np.isin(np.arange(t.size), hj.decimated_steps(t.size // 5, 5))
         if not dec.any():
             assert np.all(np.isnan(m.disturbance_rms.values))
             continue
