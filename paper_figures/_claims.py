@@ -51,7 +51,7 @@ def _verdict(n_ok, n):
 
 def compute_claims(datasets: dict) -> list[dict]:
     """Rows ``{"claim", "test", "number", "values", "rule", "verdict"}`` from the batches
-    ``main``, ``hosm_fullrate``, ``hosm_nocomp_fullrate`` and ``fd_fullrate``."""
+    of `paper_figures._simulate.BATCHES`."""
     m = datasets["main"]
     t = m.time.values
     T = float(t[-1])
@@ -111,13 +111,17 @@ def compute_claims(datasets: dict) -> list[dict]:
         )
 
     # 3. estimated disturbances follow the computed ones ----------------------------------
-    de = m.disturbance_estimate.transpose("case", "time", "output").values
-    ld = m.lumped_disturbance.transpose("case", "time", "output").values
-    w = t >= t_tr
-    ia = cases.index("a-literal")
+    # from every sampling step (the ``disturbance_fullrate`` batch): RMS values over time
+    full = datasets["disturbance_fullrate"]
+    de = full.disturbance_estimate.transpose("case", "time", "output").values
+    ld = full.lumped_disturbance.transpose("case", "time", "output").values
+    t_full = full.time.values
+    d_cases = list(full.case.values)
+    w = t_full >= t_tr
+    ia = d_cases.index("a-literal")
     ripple = np.sqrt(np.mean((de[ia, w] - ld[ia, w]) ** 2, axis=0))
     for case in ("b-literal", "b-delayed", "c-literal", "c-delayed"):
-        ci = cases.index(case)
+        ci = d_cases.index(case)
         rms_err = np.sqrt(np.mean((de[ci, w] - ld[ci, w]) ** 2, axis=0))
         rms_true = np.sqrt(np.mean(ld[ci, w] ** 2, axis=0))
         rel = rms_err / np.maximum(rms_true, 1e-300)
@@ -128,7 +132,8 @@ def compute_claims(datasets: dict) -> list[dict]:
         rows.append(
             dict(
                 claim="estimated disturbances follow the computed ones",
-                test=f"{case}: RMS(zf - xi_d) / RMS(xi_d) over t >= {t_tr:g} s per channel "
+                test=f"{case}: RMS(zf - xi_d) / RMS(xi_d) over every step of t >= {t_tr:g} s "
+                "per channel "
                 f"(xi_d: lumped ground truth y^(r) - v); active channels (RMS(xi_d) > "
                 f"{RIPPLE_FACTOR:g}x the estimate's ripple in (a), "
                 f"{_fmt(float(ripple.max()), '.2g')}): {', '.join(act) or 'none'}",
@@ -141,10 +146,10 @@ def compute_claims(datasets: dict) -> list[dict]:
         )
     # observer bound after each switch
     for case in ("b-literal", "b-delayed", "c-literal", "c-delayed"):
-        ci = cases.index(case)
+        ci = d_cases.index(case)
         fr = {}
         for ts in SWITCH_TIMES:
-            win = (t >= ts) & (t < ts + 5.0)
+            win = (t_full >= ts) & (t_full < ts + 5.0)
             if win.sum() == 0:
                 continue
             fr[f"{ts:g} s"] = float((np.abs(ld[ci, win, :3]).max(axis=1) > alpha).mean())

@@ -1,4 +1,4 @@
-"""The simulations behind the figures and the claims: three vmapped batches.
+"""The simulations behind the figures and the claims: five vmapped batches.
 
 1. ``main``: the HOSM loop over the paper's horizon, logged every ``log_every`` steps:
    scenarios (a), (b), (c) in the literal reading, (b), (c) in the delayed reading, and
@@ -11,6 +11,12 @@
    the derivative source and no disturbance compensation: the plain baseline the
    chattering claim is judged against (the library's finite-difference loop would otherwise
    still subtract the HOSM observer's filtered injections).
+5. ``disturbance_fullrate``: the HOSM loop on (a) and on (b), (c) in both readings over the
+   whole horizon, logged at every sampling step and kept only for the disturbance estimate
+   and its ground truth: the claim that the estimate follows the disturbance is an RMS over
+   time, which the main batch's samples every 10 steps get wrong where the estimate's
+   chattering (about 250 Hz) locks its phase to the logging (the yaw channel of (c): 0.26
+   from the logged samples against 0.21 from every step, across the claim's 0.25).
 
 With ``gains`` (a gains file written by ``hosmjax tune``, a `hosmjax.TunableGains` or its
 dict) every loop runs with those observer and controller gains instead of the paper's (the
@@ -33,7 +39,7 @@ NOISE_STD = (1e-4, 1e-4, 1e-4, 1e-4)
 
 @dataclasses.dataclass(frozen=True)
 class Settings:
-    """Horizon and sampling of the four batches (full run or ``--quick``)."""
+    """Horizon and sampling of the batches (full run or ``--quick``)."""
 
     duration: float = hj.PAPER_DEFAULTS["duration"]
     dt: float = hj.PAPER_DEFAULTS["dt"]
@@ -56,14 +62,16 @@ MAIN_CASES = (
     ("b-literal-noisy", "b", "literal", True),
     ("c-literal-noisy", "c", "literal", True),
 )
-BATCHES = ("main", "hosm_fullrate", "hosm_nocomp_fullrate", "fd_fullrate")
+BATCHES = ("main", "hosm_fullrate", "hosm_nocomp_fullrate", "fd_fullrate", "disturbance_fullrate")
 FULLRATE_CASES = (
     ("a-literal", "a", "literal", False),
     ("a-literal-noisy", "a", "literal", True),
 )
+DISTURBANCE_CASES = tuple(c for c in MAIN_CASES if not c[3])
+DISTURBANCE_VARIABLES = ("disturbance_estimate", "lumped_disturbance", "final_status", "fail_time")
 
 
-def _batch(loop, cases, config, label, extra_attrs, log):
+def _batch(loop, cases, config, label, extra_attrs, log, variables=None):
     t0 = time.perf_counter()
     stacked = hj.stack_cases(
         [
@@ -86,6 +94,8 @@ def _batch(loop, cases, config, label, extra_attrs, log):
             **extra_attrs,
         },
     )
+    if variables is not None:
+        ds = ds[list(variables)]
     ds = ds.assign_coords(noisy=("case", [bool(c[3]) for c in cases]))
     log(
         f"  {label}: {len(cases)} cases, {config.duration:g} s at dt={config.dt:g} s, "
@@ -114,7 +124,7 @@ def batch_gains(ds) -> dict | None:
 
 
 def simulate_all(settings: Settings, log=print, *, gains=None) -> dict:
-    """Run the four batches; returns ``{"main": ds, "hosm_fullrate": ds, "fd_fullrate": ds}``.
+    """Run the five batches; returns ``{name: ds}`` for every name of `BATCHES`.
 
     `gains`: None (the paper's) or tuned gains (a gains file's path, a `TunableGains` or its
     dict), applied to every loop."""
@@ -139,4 +149,9 @@ def simulate_all(settings: Settings, log=print, *, gains=None) -> dict:
         nocomp, FULLRATE_CASES, full_cfg, "hosm_nocomp_fullrate", extra, log
     )
     out["fd_fullrate"] = _batch(fd, FULLRATE_CASES, full_cfg, "fd_fullrate", extra, log)
+    dist_cfg = hj.paper_config(duration=settings.duration, dt=settings.dt, log_every=1)
+    out["disturbance_fullrate"] = _batch(
+        hosm, DISTURBANCE_CASES, dist_cfg, "disturbance_fullrate", extra, log,
+        variables=DISTURBANCE_VARIABLES,
+    )  # fmt: skip
     return out
