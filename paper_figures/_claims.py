@@ -62,14 +62,18 @@ def compute_claims(datasets: dict) -> list[dict]:
     rows = []
 
     # 1. estimation errors vanish in finite time ------------------------------------------
-    err = (m.estimate - m.true_derivative).transpose("case", "time", "order", "output").values
+    # from every sampling step (the ``estimation_fullrate`` batch, up to the first switch)
+    est = datasets["estimation_fullrate"]
+    err = (est.estimate - est.true_derivative).transpose("case", "time", "order", "output").values
+    t_est = est.time.values
+    e_cases = list(est.case.values)
     for case in ("a-literal", "a-literal-noisy"):
-        ci = cases.index(case)
+        ci = e_cases.index(case)
         settle, n_ok, n = {}, 0, 0
         for oi, o in enumerate(m.output.values):
             tols = PSI_TOL if o == "psi" else EST_TOL
             for k, tol in tols.items():
-                ts = _settle_time(t, err[ci, :, k, oi], tol, t_first)
+                ts = _settle_time(t_est, err[ci, :, k, oi], tol, t_first)
                 settle[f"{o}^({k})"] = ts
                 n += 1
                 n_ok += ts < t_tr
@@ -78,8 +82,8 @@ def compute_claims(datasets: dict) -> list[dict]:
             dict(
                 claim="estimation errors vanish in finite time",
                 test=f"{case}: time each estimated derivative enters and stays within its "
-                f"tolerance up to {t_first:g} s (tol {EST_TOL} for x0, y0, z0; {PSI_TOL} "
-                "for psi, ~5-10x the Euler floor)",
+                f"tolerance up to {t_first:g} s, at every step (tol {EST_TOL} for x0, y0, z0; "
+                f"{PSI_TOL} for psi, ~5-10x the Euler floor)",
                 number=f"latest settling {_fmt(worst)} s; {n_ok}/{n} settle before {t_tr:g} s",
                 values=settle,
                 rule=f"holds if all {n} settle before {t_tr:g} s, partly if some do, "

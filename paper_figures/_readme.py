@@ -41,12 +41,13 @@ def write_figures_md(rows: list[dict], path: Path, gains: dict | None = None) ->
         "",
         *([gains_note(gains), ""] if gains is not None else []),
         "Reproduced with `make figures` (`python -m paper_figures --out paper_figures/out`): "
-        "the simulations run as five vmapped batches (the HOSM loop on scenarios (a), (b), (c) "
+        "the simulations run as six vmapped batches (the HOSM loop on scenarios (a), (b), (c) "
         "in the literal reading, (b), (c) in the delayed reading and (a), (b), (c) with "
         "measurement noise; logged at every step for the chattering measure, the HOSM "
         "loop with and without disturbance compensation and the finite-difference baseline; "
-        "and the noise-free cases of the first batch logged at every step for the disturbance "
-        "estimate's RMS error, whose chattering the samples every 10 steps alias). "
+        "and, logged at every step because the samples every 10 steps alias the chattering, "
+        "the noise-free cases of the first batch for the disturbance estimate's RMS error and "
+        "(a) up to the first switch for the estimation errors' settling times). "
         "Each figure's data is saved next to it as netCDF (`figNN.nc`); "
         "`python -m paper_figures --out paper_figures/out --redraw` redraws without "
         "simulating.",

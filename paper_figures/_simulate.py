@@ -1,4 +1,4 @@
-"""The simulations behind the figures and the claims: five vmapped batches.
+"""The simulations behind the figures and the claims: six vmapped batches.
 
 1. ``main``: the HOSM loop over the paper's horizon, logged every ``log_every`` steps:
    scenarios (a), (b), (c) in the literal reading, (b), (c) in the delayed reading, and
@@ -17,6 +17,11 @@
    time, which the main batch's samples every 10 steps get wrong where the estimate's
    chattering (about 250 Hz) locks its phase to the logging (the yaw channel of (c): 0.26
    from the logged samples against 0.21 from every step, across the claim's 0.25).
+6. ``estimation_fullrate``: the HOSM loop on (a), noise-free and noisy, up to the first
+   switch (10 s), logged at every sampling step and kept only for the estimates and their
+   ground truth: the settling times of the estimation-error claim. From the samples every
+   10 steps they come out early where an excursion above the tolerance falls between two
+   samples (up to 0.4 s with noise, in the first 4 s).
 
 With ``gains`` (a gains file written by ``hosmjax tune``, a `hosmjax.TunableGains` or its
 dict) every loop runs with those observer and controller gains instead of the paper's (the
@@ -62,13 +67,19 @@ MAIN_CASES = (
     ("b-literal-noisy", "b", "literal", True),
     ("c-literal-noisy", "c", "literal", True),
 )
-BATCHES = ("main", "hosm_fullrate", "hosm_nocomp_fullrate", "fd_fullrate", "disturbance_fullrate")
+BATCHES = (
+    "main", "hosm_fullrate", "hosm_nocomp_fullrate", "fd_fullrate", "disturbance_fullrate",
+    "estimation_fullrate",
+)  # fmt: skip
 FULLRATE_CASES = (
     ("a-literal", "a", "literal", False),
     ("a-literal-noisy", "a", "literal", True),
 )
 DISTURBANCE_CASES = tuple(c for c in MAIN_CASES if not c[3])
 DISTURBANCE_VARIABLES = ("disturbance_estimate", "lumped_disturbance", "final_status", "fail_time")
+ESTIMATION_VARIABLES = ("estimate", "true_derivative", "final_status", "fail_time")
+FIRST_SWITCH = 10.0
+"""The first switch of the paper's disturbances [s]: the estimation claim's horizon."""
 
 
 def _batch(loop, cases, config, label, extra_attrs, log, variables=None):
@@ -124,7 +135,7 @@ def batch_gains(ds) -> dict | None:
 
 
 def simulate_all(settings: Settings, log=print, *, gains=None) -> dict:
-    """Run the five batches; returns ``{name: ds}`` for every name of `BATCHES`.
+    """Run the batches; returns ``{name: ds}`` for every name of `BATCHES`.
 
     `gains`: None (the paper's) or tuned gains (a gains file's path, a `TunableGains` or its
     dict), applied to every loop."""
@@ -153,5 +164,12 @@ def simulate_all(settings: Settings, log=print, *, gains=None) -> dict:
     out["disturbance_fullrate"] = _batch(
         hosm, DISTURBANCE_CASES, dist_cfg, "disturbance_fullrate", extra, log,
         variables=DISTURBANCE_VARIABLES,
+    )  # fmt: skip
+    est_cfg = hj.paper_config(
+        duration=min(FIRST_SWITCH, settings.duration), dt=settings.dt, log_every=1
+    )
+    out["estimation_fullrate"] = _batch(
+        hosm, FULLRATE_CASES, est_cfg, "estimation_fullrate", extra, log,
+        variables=ESTIMATION_VARIABLES,
     )  # fmt: skip
     return out
