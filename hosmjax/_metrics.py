@@ -49,10 +49,10 @@ def decimated_steps(n_logs: int, every: int) -> np.ndarray:
     offset $o_i \in \{0, \dots, \text{every} - 1\}$ of block $i$ from a fixed integer hash
     of $i$ (splitmix64's finalizer, modulo `every`), the same on every machine and version.
 
-    Stratified random sampling: each step of a block is drawn with probability
-    1 / `every`, so a mean over the drawn steps estimates the mean over every step whatever
-    the signal's period, where a fixed offset aliases a signal whose period divides a
-    multiple of `every`."""
+    Stratified sampling with pseudo-random offsets: across blocks every offset comes up
+    equally often and in no periodic order, so a mean over the drawn steps estimates the
+    mean over every step whatever the signal's period. A fixed offset sees a signal whose
+    period divides `every` (or twice `every`) at one (or two) of its phases only."""
     if every < 1 or n_logs < 0:
         raise ValueError(f"every must be >= 1 and n_logs >= 0; got every={every}, n_logs={n_logs}")
     i = np.arange(n_logs, dtype=np.uint64)

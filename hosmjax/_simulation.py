@@ -335,7 +335,8 @@ class Signals(eqx.Module):
       Both chatter at the sampling rate (about 250 Hz in the paper's loop), so a trace of the
       logged samples alone is a stroboscopic view of the chattering: its spread grows and
       shrinks with the phase of the chattering at the logging instants, while the chattering
-      itself does not change. The block extremes bound every sample.
+      itself does not change. The block extremes bound every sample. (`control_step` with
+      `log=True` sees one step only: there they are that step's own values.)
     """
 
     t: Float[Array, ""]

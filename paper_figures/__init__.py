@@ -71,6 +71,12 @@ def main(argv: list[str] | None = None) -> int:
     data = out / "data"
     if args.redraw:
         log(f"reading the saved datasets from {out}")
+        missing = [str(data / f"{b}.nc") for b in BATCHES if not (data / f"{b}.nc").is_file()]
+        if missing:
+            parser.error(
+                f"--redraw needs the datasets of every batch; missing: {', '.join(missing)} "
+                "(written by an older version, or never): simulate again without --redraw"
+            )
         batches = {b: hj.read_dataset(data / f"{b}.nc") for b in BATCHES}
         fig_data = {n: hj.read_dataset(out / f"{n}.nc") for n in FIGURES}
         quick = bool(batches["main"].attrs.get("quick", 0))

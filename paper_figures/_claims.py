@@ -122,8 +122,8 @@ def compute_claims(datasets: dict) -> list[dict]:
     t_full = full.time.values
     d_cases = list(full.case.values)
     w = t_full >= t_tr
-    ia = d_cases.index("a-literal")
-    ripple = np.sqrt(np.mean((de[ia, w] - ld[ia, w]) ** 2, axis=0))
+    ia_d = d_cases.index("a-literal")
+    ripple = np.sqrt(np.mean((de[ia_d, w] - ld[ia_d, w]) ** 2, axis=0))
     for case in ("b-literal", "b-delayed", "c-literal", "c-delayed"):
         ci = d_cases.index(case)
         rms_err = np.sqrt(np.mean((de[ci, w] - ld[ci, w]) ** 2, axis=0))
@@ -176,6 +176,7 @@ def compute_claims(datasets: dict) -> list[dict]:
 
     # 4. more sensitive to moments than to forces -----------------------------------------
     F = m.rotor_forces.transpose("case", "time", "rotor").values
+    ia = cases.index("a-literal")
     after = t >= (SWITCH_TIMES[0] if T > SWITCH_TIMES[0] else t_tr)
     n_ok, n, vals = 0, 0, {}
     for reading in ("literal", "delayed"):

@@ -104,8 +104,8 @@ def _envelope(ax, t, y, color, low, high, label=None, bins=700, lw=0.6):
     (`low`, `high`: per logged sample, the minimum and maximum over its logging block),
     binned, plus the bin mean of the logged samples `y`."""
     n = t.size
-    if n <= 2 * bins:
-        ax.fill_between(t, low, high, color=color, alpha=0.3, lw=0)
+    if n <= 2 * bins:  # each sample's band covers its block: from it to the next sample
+        ax.fill_between(t, low, high, step="post", color=color, alpha=0.3, lw=0)
         ax.plot(t, y, color=color, lw=lw, label=label)
         return
     edges = np.linspace(0, n, bins + 1).astype(int)
@@ -277,8 +277,8 @@ def _fig_forces(ds, name):
             if j == len(ds.case.values) - 1:  # rows share y: one range over every column
                 late = t >= clip
                 all_lo, all_hi = _extremes(ds, "rotor_forces", rotor=r)
-                lo = np.percentile(all_lo[:, late], 0.5)
-                hi = np.percentile(all_hi[:, late], 99.5)
+                lo = np.nanpercentile(all_lo[:, late], 0.5)  # a failed case's band: NaN
+                hi = np.nanpercentile(all_hi[:, late], 99.5)
                 pad = 0.1 * (hi - lo) + 0.05
                 ax.set_ylim(lo - pad, hi + pad)
             if j == 0:
@@ -329,7 +329,7 @@ def _fig_dist(ds, name):
             # scale to the signal after the initial transient (the first seconds reach +-4)
             late = t >= clip
             spread = np.maximum(np.abs(est_lo[late]), np.abs(est_hi[late]))
-            lim = 1.15 * max(np.abs(tru[late]).max(), np.percentile(spread, 99.5))
+            lim = 1.15 * max(np.abs(tru[late]).max(), np.nanpercentile(spread, 99.5))
             ax.set_ylim(-lim, lim)
             if j == 0:
                 ax.set_ylabel(rf"$\xi_{{{i + 1}}}$ ({OUT_LAB[o]}) [{DIST_UNIT[o]}]")

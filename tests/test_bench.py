@@ -67,7 +67,8 @@ def test_bound_programs_integrate_what_they_claim():
     )  # fmt: skip
     x0 = np.asarray(cases.x0)
     trivial = np.asarray(jax.jit(jax.vmap(programs["diffrax RK4, trivial field"]))(cases))
-    np.testing.assert_allclose(trivial, x0 * np.exp(-1e-3 * 0.05), rtol=1e-15, atol=0)
+    # RK4's error is 1e-21 here: what remains is the rounding of 50 steps (a few 1e-16)
+    np.testing.assert_allclose(trivial, x0 * np.exp(-1e-3 * 0.05), rtol=2e-14, atol=0)
 
     plant = np.asarray(jax.jit(jax.vmap(programs["plant step alone"]))(cases))
     case = jax.tree_util.tree_map(lambda a: a[1], cases)
