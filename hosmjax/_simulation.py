@@ -576,7 +576,7 @@ def _signals(
     true_der = true_output_derivatives(t, x, ubar, args)
     controls, forces = _controls_and_forces(x, ubar, case.params)
     if extremes is None:
-        own = (forces, rec.disturbance_estimate)
+        own = _fast_signals(case, rec)
         extremes = (own, own)
     (forces_lo, dist_lo), (forces_hi, dist_hi) = extremes
     return Signals(
@@ -694,8 +694,6 @@ def simulate(loop: ClosedLoop, case: Case, config: SimulationConfig) -> Simulati
 
 def _vmapped_simulate(loop, cases, config, loop_axis):
     return jax.vmap(simulate, in_axes=(loop_axis, 0, None))(loop, cases, config)
-
-
 
 
 def simulate_batch(

@@ -37,6 +37,8 @@ import time
 
 import hosmjax as hj
 
+from ._claims import SWITCH_TIMES  # the estimation claim's horizon: up to the first switch
+
 NOISE_STD = (1e-4, 1e-4, 1e-4, 1e-4)
 """Measurement-noise standard deviation on (x0, y0, z0, psi) [m, m, m, rad]: 0.1 mm and
 0.1 mrad, the order of a motion-capture system, the best a real quadrotor gets."""
@@ -78,8 +80,6 @@ FULLRATE_CASES = (
 DISTURBANCE_CASES = tuple(c for c in MAIN_CASES if not c[3])
 DISTURBANCE_VARIABLES = ("disturbance_estimate", "lumped_disturbance", "final_status", "fail_time")
 ESTIMATION_VARIABLES = ("estimate", "true_derivative", "final_status", "fail_time")
-FIRST_SWITCH = 10.0
-"""The first switch of the paper's disturbances [s]: the estimation claim's horizon."""
 
 
 def _batch(loop, cases, config, label, extra_attrs, log, variables=None):
@@ -166,7 +166,7 @@ def simulate_all(settings: Settings, log=print, *, gains=None) -> dict:
         variables=DISTURBANCE_VARIABLES,
     )  # fmt: skip
     est_cfg = hj.paper_config(
-        duration=min(FIRST_SWITCH, settings.duration), dt=settings.dt, log_every=1
+        duration=min(SWITCH_TIMES[0], settings.duration), dt=settings.dt, log_every=1
     )
     out["estimation_fullrate"] = _batch(
         hosm, FULLRATE_CASES, est_cfg, "estimation_fullrate", extra, log,
