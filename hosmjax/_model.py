@@ -1,4 +1,4 @@
-r"""The quadrotor's extended 14-state model (paper, equations (1)-(7); MODEL.md).
+r"""The quadrotor's extended 14-state model (paper, equations (1)-(7); `docs/model.md`).
 
 State, in this order everywhere in the package:
 
@@ -42,7 +42,7 @@ def _f64(x):
 
 
 class QuadrotorParams(eqx.Module):
-    r"""Physical parameters of the quadrotor (paper, section V; MODEL.md "Scenarios").
+    r"""Physical parameters of the quadrotor (paper, section V; `docs/model.md`, "Parameters").
 
     Every field is an array, so a batch of parameter sets is a `QuadrotorParams` whose
     fields have a leading batch dimension (and `jax.vmap` maps over it).
@@ -146,7 +146,7 @@ def quadrotor_rhs(
 ) -> Float[Array, "14"]:
     r"""Time derivative of the extended state for given input and aerodynamic terms.
 
-    Equations (1)-(7) of the paper as written in MODEL.md:
+    Equations (1)-(7) of the paper as written in `docs/model.md` ("Dynamics"):
 
     $$(\psi', \theta', \phi') = M(\theta, \phi)\,\omega,\quad
     m (u_0, v_0, w_0)' = (A_x, A_y, A_z + m g) - \zeta R e_3,$$
@@ -224,7 +224,7 @@ def _rotor_matrix(C) -> Float[Array, "4 4"]:
 
 
 def rotor_matrix(params: QuadrotorParams) -> Float[Array, "4 4"]:
-    r"""The linear map $F \mapsto (u_1, u_2, u_3, u_4)$ of section II with MODEL.md's
+    r"""The linear map $F \mapsto (u_1, u_2, u_3, u_4)$ of section II with `docs/model.md`'s
     correction 4: $u_1 = \sum F_i$, $u_2 = F_4 - F_2$, $u_3 = F_3 - F_1$,
     $u_4 = C (F_1 - F_2 + F_3 - F_4)$."""
     return _rotor_matrix(params.C)

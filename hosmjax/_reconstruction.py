@@ -1,4 +1,4 @@
-r"""Output-state reconstruction (paper, equations (24)-(27), with MODEL.md's corrections).
+r"""Output-state reconstruction (paper, equations (24)-(27), with `docs/model.md`'s corrections).
 
 From the observer's estimates of acceleration $a = \hat x_3$ and jerk $j = \hat x_4$ per axis,
 the yaw estimate $\hat\psi = \hat x_5$ and rate $\hat x_6$, and the controller's own thrust

@@ -11,7 +11,7 @@ This module is the one place where those choices are made:
 | horizon, step | 60 s, $dt = 10^{-3}$ s, logged every 10 steps | switches at 10, 20, 40 s; 20 s after the last |
 | observer | paper gains, $L = 1$, explicit Euler | the paper's implied discretization |
 | disturbance filter | first order, time constant 0.05 s | not given |
-| switch-on reading | `"literal"` ($A = a \sin 0.1 t$ for $t \ge t_k$) | MODEL.md's default |
+| switch-on reading | `"literal"` ($A = a \sin 0.1 t$ for $t \ge t_k$) | `docs/model.md`'s default ("Switch-on readings") |
 | plant solver | classical RK4, one step per period | RK4-class |
 """
 

@@ -1,5 +1,5 @@
 """An independent derivation of the quadrotor's linearizing terms by symbolic
-differentiation (sympy) of the model as written in MODEL.md: the reference for the AD Lie
+differentiation (sympy) of the model as written in `docs/model.md`: the reference for the AD Lie
 terms in `test_lie.py` and the closed form timed by `experiments/benchmarks/bench_lie.py`."""
 
 import sympy as sp

@@ -13,7 +13,7 @@ import hosmjax as hj
 
 @functools.cache
 def _symbolic_terms():
-    """b(x) and Delta(x) of the quadrotor by symbolic differentiation of MODEL.md's model."""
+    """b(x) and Delta(x) of the quadrotor by symbolic differentiation of `docs/model.md`'s model."""
     fn = symbolic_lie_terms(modules="numpy")
     return lambda x, prm: tuple(np.asarray(a, dtype=np.float64) for a in fn(x, prm))
 

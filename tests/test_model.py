@@ -38,7 +38,7 @@ def test_hover_is_an_equilibrium():
 
 
 def test_rhs_matches_equations_term_by_term():
-    """Independent NumPy transcription of MODEL.md's equations (1)-(7)."""
+    """Independent NumPy transcription of `docs/model.md`'s equations (1)-(7)."""
     p = hj.QuadrotorParams(m=1.7, Ix=0.9, Iy=1.1, Iz=1.6, d=0.12)
     x = np.asarray(_random_state(jax.random.PRNGKey(3)))
     u = np.array([0.3, -0.2, 0.5, 0.1])
