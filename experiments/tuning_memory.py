@@ -1,26 +1,32 @@
-"""Peak memory of the reverse-mode tuning gradient: 256 cases of the default tuning study
-(`sweeps/tuning.toml`) over 20 s at dt = 1e-3, `jax.checkpoint` over scan segments.
+"""Cost of the reverse-mode tuning gradient on a long horizon: 256 cases of the default tuning
+study (`sweeps/tuning.toml`, both readings) over 20 s at dt = 1e-3, against one exact forward
+pass of the same batch.
 
-Reports XLA's memory analysis of the compiled gradient program (arguments, outputs and
-temporaries: the tape of the segment boundaries and of one segment being recomputed) for
-several segment lengths, and, with `--run`, the process's peak resident memory after one
-evaluation. Prints a table and writes JSON.
+Runs in this process: the exact objective, then the surrogate's per-case first-order
+gradient (reverse mode, each step rematerialised; `--segment S` also rematerialises segments
+of S steps, which bounds the memory of the stored carries at the price of a second forward
+replay). Reports compile times, XLA's memory estimate of each compiled program, the run
+times and their ratio, and the process's peak resident memory (compilation included; run one
+configuration per process to read it for that configuration alone). Prints a table and
+writes JSON.
 
-    python experiments/tuning_memory.py --out results/tuning_memory.json --run
+    python experiments/tuning_memory.py --out results/tuning_memory.json
+    python experiments/tuning_memory.py --out results/tuning_memory_seg.json --segment 1000
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
-import re
 import resource
 import time
 from pathlib import Path
 
 import equinox as eqx
 import jax
-import numpy as np
+import jax.flatten_util
+import jax.numpy as jnp
 
 import hosmjax as hj
 
@@ -32,48 +38,54 @@ def main(argv=None) -> int:
     p.add_argument("--out", required=True)
     p.add_argument("--cases", type=int, default=256)
     p.add_argument("--duration", type=float, default=20.0)
-    p.add_argument("--segments", type=int, nargs="+", default=[100])
-    p.add_argument("--run", action="store_true", help="also evaluate the gradient once")
+    p.add_argument("--segment", type=int, default=None,
+                   help="rematerialised segment length (default: none, every step's carry "
+                        "kept)")  # fmt: skip
+    p.add_argument("--mode", choices=("reverse", "forward"), default="reverse")
     a = p.parse_args(argv)
-    text = re.sub(r"(?m)^cases = \d+", f"cases = {a.cases}", STUDY.read_text(), count=1)
-    text = re.sub(r"(?m)^duration = [0-9.e+-]+", f"duration = {a.duration}", text, count=1)
-    opts, study = hj.parse_tuning(text)
-    loop, cases, config = hj.study_batch(study, np.arange(a.cases))
-    gains = hj.TunableGains.paper()
-    params, frozen = eqx.partition(gains, hj.tune_mask())
+    opts, study = hj.parse_tuning(STUDY.read_text())
+    study = dataclasses.replace(study, cases=max(study.cases, a.cases // study.n_points))
+    base, cases, config = hj.study_batch(study, hj.split_indices(study, a.cases))
+    config = hj.SimulationConfig(dt=config.dt, duration=a.duration, log_every=1)
+    weights = hj.ObjectiveWeights(settle=opts["settle"], chattering_limit=1000.0,
+                                  chattering_penalty=1.0)  # fmt: skip
+    segment = a.segment or config.n_steps
+    tuner = hj.Tuner(base=base, config=config, weights=weights, mode=a.mode, segment=segment)
+    params, frozen = eqx.partition(hj.TunableGains.paper(), hj.tune_mask())
+    flat, unravel = jax.flatten_util.ravel_pytree(params)
+    w = jnp.full(a.cases, 1.0 / a.cases)
+    options = hj.backend_compiler_options()
+    programs = {
+        "exact objective": jax.jit(
+            lambda v, c: tuner.exact_loss(eqx.combine(unravel(v), frozen), c),
+            compiler_options=options),
+        f"first-order gradient ({a.mode})": jax.jit(
+            lambda v, c: tuner.case_gradients(v, unravel, frozen, c, w),
+            compiler_options=options),
+    }  # fmt: skip
     rows = []
-    for segment in a.segments:
-        tuner = hj.Tuner(
-            base=loop, config=config, weights=hj.ObjectiveWeights(), mode="reverse",
-            segment=segment, smoothing=opts["smoothing"],
-        )  # fmt: skip
-        fn = jax.jit(lambda p_, c, t=tuner: t.value_and_grad(p_, frozen, c))
+    for name, fn in programs.items():
         t0 = time.perf_counter()
-        compiled = fn.lower(params, cases).compile()
+        compiled = fn.lower(flat, cases).compile()
         compile_s = time.perf_counter() - t0
         mem = compiled.memory_analysis()
-        row = dict(
-            segment=segment, cases=a.cases, duration=a.duration, n_steps=config.n_steps,
-            compile_s=compile_s, temp_bytes=int(mem.temp_size_in_bytes),
-            argument_bytes=int(mem.argument_size_in_bytes),
-            output_bytes=int(mem.output_size_in_bytes),
-        )  # fmt: skip
-        estimate = (row["temp_bytes"] + row["argument_bytes"] + row["output_bytes"]) / 2**20
-        print(f"segment {segment:5d}: XLA peak estimate {estimate:9.1f} MiB, compile "
-              f"{compile_s:6.1f} s", flush=True)  # fmt: skip
-        if a.run:
-            t0 = time.perf_counter()
-            value, _ = jax.block_until_ready(compiled(params, cases))
-            row["run_s"] = time.perf_counter() - t0
-            row["value"] = float(value)
-            row["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-        rows.append(row)
-        if a.run:
-            print(f"segment {segment:5d}: run {row['run_s']:6.1f} s, process peak RSS "
-                  f"{row['peak_rss_mib']:8.1f} MiB (compilation included)", flush=True)  # fmt: skip
+        est = (mem.temp_size_in_bytes + mem.argument_size_in_bytes + mem.output_size_in_bytes)
+        t0 = time.perf_counter()
+        jax.block_until_ready(compiled(flat, cases))
+        run_s = time.perf_counter() - t0
+        rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        rows.append(dict(program=name, compile_s=compile_s, run_s=run_s, xla_memory_mib=est / 2**20,
+                         peak_rss_mib_so_far=rss))  # fmt: skip
+        print(f"{name:30s} compile {compile_s:6.1f} s, run {run_s:7.1f} s, XLA memory "
+              f"{est / 2**20:8.1f} MiB, process peak RSS so far {rss:8.1f} MiB",
+              flush=True)  # fmt: skip
+    ratio = rows[1]["run_s"] / rows[0]["run_s"]
+    print(f"gradient / exact forward pass = {ratio:.2f} ({a.cases} cases x {a.duration:g} s, "
+          f"segment {'none' if a.segment is None else a.segment})", flush=True)  # fmt: skip
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(rows, indent=2))
+    out.write_text(json.dumps(dict(cases=a.cases, duration=a.duration, segment=a.segment,
+                                   mode=a.mode, rows=rows, ratio=ratio), indent=2))  # fmt: skip
     return 0
 
 

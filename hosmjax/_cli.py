@@ -19,7 +19,7 @@ def _cmd_simulate(args) -> int:
         inner_state=args.inner_state,
     )
     if args.gains:
-        from ._tuning import load_gains
+        from ._gains import load_gains
 
         loop = load_gains(args.gains).apply(loop)
     config = paper_config(duration=args.duration, dt=args.dt, log_every=args.log_every)
@@ -102,15 +102,27 @@ def _cmd_report(args) -> int:
 
 
 def _cmd_tune(args) -> int:
-    from ._tuning import run_tuning
+    from ._tuning import run_front, run_tuning
 
+    if args.steps is not None and args.steps < 1:
+        raise ValueError(f"--steps must be >= 1 (gradient iterations); got {args.steps}")
+    if args.budget is not None and not args.budget > 0:
+        raise ValueError(f"--budget must be > 0 seconds per method; got {args.budget}")
+    overrides = dict(steps=args.steps, budget_s=args.budget, methods=args.methods)
     t0 = time.perf_counter()
-    summary = run_tuning(args.study, args.out, steps=args.steps)
-    print(
-        f"wrote {args.out} in {time.perf_counter() - t0:.0f} s "
-        f"(gradient {summary['wall_gradient_s']:.0f} s, CMA-ES {summary['wall_cma_s']:.0f} s, "
-        f"{summary['budget_sims']} batch simulations each)"
-    )
+    if args.front:
+        run_front(args.study, args.out, ratios=args.ratios, **overrides)
+        print(f"wrote {args.out} in {time.perf_counter() - t0:.0f} s (front.png, one directory "
+              "per chattering budget)")  # fmt: skip
+        return 0
+    summary = run_tuning(args.study, args.out, **overrides)
+    walls = ", ".join(f"{m} {w:.0f} s" for m, w in summary["wall_s"].items())
+    print(f"wrote {args.out} in {time.perf_counter() - t0:.0f} s ({walls}; "
+          f"{summary['n_tuned']} tuned gains)")  # fmt: skip
+    for r in summary["held_out"]:
+        if not r["meets_chattering_limit"]:
+            print(f"note: {r['design']} exceeds the chattering limit on the held-out cases "
+                  f"({r['chattering_ratio']:.3f} x the paper's)")  # fmt: skip
     return 0
 
 
@@ -172,10 +184,22 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--gains", default=None, help="gains JSON written by `hosmjax tune`")
     s.set_defaults(func=_cmd_simulate)
 
-    t = sub.add_parser("tune", help="tune the observer and controller gains (optax, CMA-ES)")
-    t.add_argument("study", help="tuning TOML (a Monte Carlo study plus a [tuning] table)")
+    t = sub.add_parser(
+        "tune", help="tune the observer and controller gains (gradients, CMA-ES, random search)"
+    )
+    t.add_argument("study", help="tuning TOML (a Monte Carlo study plus a [tuning] table), "
+                   "e.g. sweeps/tuning.toml")  # fmt: skip
     t.add_argument("--out", required=True, help="output directory")
-    t.add_argument("--steps", type=int, default=None, help="override tuning.steps")
+    t.add_argument("--budget", type=float, default=None,
+                   help="wall-time budget per method [s] (default: tuning.budget_s)")  # fmt: skip
+    t.add_argument("--steps", type=int, default=None,
+                   help="at most this many gradient iterations")  # fmt: skip
+    t.add_argument("--methods", nargs="+", default=None, choices=("gradient", "cma", "random"),
+                   help="methods to run (default: tuning.methods)")  # fmt: skip
+    t.add_argument("--front", action="store_true",
+                   help="trade-off front: tune at each budget of tuning.front_ratios")  # fmt: skip
+    t.add_argument("--ratios", type=float, nargs="+", default=None,
+                   help="chattering budgets of --front (times the paper's)")  # fmt: skip
     t.set_defaults(func=_cmd_tune)
 
     f = sub.add_parser("figures", help="reproduce the paper's section V figures")

@@ -52,7 +52,8 @@ def _check_hurwitz(name: str, coeffs) -> None:
 
 class ControllerGains(eqx.Module):
     r"""Outer-loop gains of (14): `position` $= (\lambda_0, \lambda_1, \lambda_2, \lambda_3)$ and
-    `yaw` $= (\lambda_4, \lambda_5)$, lowest order first.
+    `yaw` $= (\lambda_4, \lambda_5)$, lowest order first. `position` of shape (4,) is shared by
+    the $x$, $y$, $z$ axes (the paper); of shape (3, 4) it holds one row per axis.
 
     Both must be coefficients of Hurwitz polynomials (checked for concrete values). Build them
     from poles with `ControllerGains.from_poles`; the default is the paper's $(s+5)^4$,
@@ -161,3 +162,60 @@ def inner_loop(
     delta_safe = jnp.where(ok, delta, eye)
     rhs = jnp.where(ok, v - b, jnp.zeros_like(b))
     return solve_decoupling(delta_safe, rhs)
+
+
+def hurwitz_coefficients(c: Float[ArrayLike, "*rows n"]) -> Float[Array, "*rows n"]:
+    r"""Coefficients $(a_0, \dots, a_{n-1})$, lowest order first, of the monic polynomial
+    $s^n + a_{n-1} s^{n-1} + \dots + a_0$ whose Routh continued fraction has the parameters
+    $c_1, \dots, c_n$, row by row:
+
+    $$\frac{N(s)}{D(s)} = c_1 s + \cfrac{1}{c_2 s + \cfrac{1}{\ddots + \cfrac{1}{c_n s}}},
+    \qquad p(s) \propto N(s) + D(s).$$
+
+    The polynomial is Hurwitz if and only if every $c_i > 0$ (Routh's criterion in Wall's
+    continued-fraction form: H.S. Wall, "Polynomials whose zeros have negative real parts",
+    Amer. Math. Monthly 52(6), 1945), so $c = e^{\rho}$ parameterises all monic Hurwitz
+    polynomials of degree $n$, one to one and smoothly, repeated roots included (where the
+    map from poles to coefficients has a singular Jacobian). Inverse: `routh_parameters`."""
+    c = jnp.asarray(c, jnp.float64)
+    n = c.shape[-1]
+    zero = jnp.zeros((*c.shape[:-1], n + 1), c.dtype)
+    num = zero.at[..., 1].set(c[..., n - 1])  # c_n s
+    den = zero.at[..., 0].set(1.0)
+    for k in range(n - 2, -1, -1):  # N_k = c_k s N_{k+1} + D_{k+1}, D_k = N_{k+1}
+        shifted = jnp.concatenate([zero[..., :1], num[..., :-1]], axis=-1)
+        num, den = c[..., k : k + 1] * shifted + den, num
+    p = num + den
+    return p[..., :n] / p[..., n:]
+
+
+def routh_parameters(coeffs: ArrayLike, name: str = "coefficients") -> np.ndarray:
+    r"""The Routh continued-fraction parameters $c_1, \dots, c_n$ of the monic polynomial with
+    coefficients $(a_0, \dots, a_{n-1})$ (lowest order first; rows for a 2-D array), the
+    inverse of `hurwitz_coefficients`. ValueError naming `name` unless the polynomial is
+    Hurwitz (every $c_i > 0$)."""
+    a = np.asarray(coeffs, np.float64)
+    if a.ndim > 1:
+        return np.stack([routh_parameters(row, name) for row in a.reshape(-1, a.shape[-1])]
+                        ).reshape(a.shape)  # fmt: skip
+    n = a.size
+    p = np.concatenate([a, [1.0]])  # lowest order first
+    parity = n % 2
+    num = np.where(np.arange(n + 1) % 2 == parity, p, 0.0)  # the part of degree n
+    den = p - num  # degree n - 1
+    out = []
+    for k in range(n):
+        deg = n - k
+        lead_d = den[deg - 1]
+        if not (np.isfinite(lead_d) and lead_d > 0):
+            _check_hurwitz(name, a)
+            raise ValueError(f"{name} must be the coefficients of a Hurwitz polynomial; got {a}")
+        ck = num[deg] / lead_d
+        if not (np.isfinite(ck) and ck > 0):
+            _check_hurwitz(name, a)
+            raise ValueError(f"{name} must be the coefficients of a Hurwitz polynomial; got {a}")
+        out.append(ck)
+        rem = num - ck * np.concatenate([[0.0], den[:-1]])
+        rem[deg] = 0.0
+        num, den = den, rem
+    return np.asarray(out)

@@ -82,6 +82,26 @@ safe-``where`` (the power is taken of $1$ where $x = 0$) makes the derivative us
 exactly $x = 0$ equal to $0$ (and the value $0$), so that values and gradients (e.g. w.r.t.
 the gains) never become NaN. Everything is otherwise plain JAX:
 jit-, vmap- and grad-compatible.
+
+Smoothing (for gradient-based tuning)
+-------------------------------------
+The pathwise derivative of the discrete differentiator is useless for tuning: the slope
+$p|x|^{p-1}$ of the fractional powers is unbounded where their arguments chatter near zero,
+and the tangent of the loop grows without bound. A smooth surrogate of width
+$\varepsilon$, $\lfloor x\rceil^p \approx x (x^2 + \varepsilon^2)^{(p-1)/2}$, bounds it.
+Two ways of choosing the widths (`SMOOTHING_MODES`, `smoothing` $= c \ge 0$):
+
+* ``"relative"``: the fractional powers of level $i$ (exponent $(n-i)/(n-i+1)$) at width
+  $\varepsilon_i = c\, L\, \tau^{\,n-i+1}$, the natural scale of their arguments in the
+  sampled steady state ($|f - z_0| \sim L\tau^{n+1}$, $|w_{i-1}| \sim L\tau^{n-i+1}$); the
+  last injection $\lambda_n L \operatorname{sign}(w_{n-1})$ stays exact, so the surrogate
+  chatters like the exact differentiator (its pathwise derivative in the state is zero, in
+  the gain $\lambda_n$ it is $\operatorname{sign}(w_{n-1})$). With $c$ of order $10$ to
+  $10^3$ the surrogate's closed-loop values agree with the exact ones to a fraction of a
+  percent.
+* ``"absolute"``: every level, the sign included, at the one width $c$ (in the units of
+  each argument). This removes the chattering of the last injection altogether, and with
+  it what a chattering term of the objective measures; kept to reproduce that comparison.
 """
 
 import typing
@@ -98,6 +118,8 @@ __all__ = ["LevantDifferentiator", "differentiate", "standard_gains"]
 
 _STANDARD_GAINS: tuple[float, ...] = (1.1, 1.5, 2.0, 3.0, 5.0, 8.0)
 _DISCRETIZATIONS: tuple[str, ...] = ("euler", "taylor")
+SMOOTHING_MODES: tuple[str, ...] = ("relative", "absolute")
+"""How a smoothing width is applied (see the module docstring)."""
 
 # Annotation aliases (also keep typeguard>=4's source instrumentation, which would try to parse
 # the dimension strings as forward references, working under `jaxtyping.jaxtyped`).
@@ -153,16 +175,16 @@ def _check_order(order) -> int:
     return order
 
 
-def _spow(x: Array, num: int, den: int, smoothing: float = 0.0) -> Array:
+def _spow(x: Array, num: int, den: int, smoothing=None) -> Array:
     r"""$\lfloor x \rceil^{p} = \operatorname{sign}(x)|x|^p$ with $p = $ `num`/`den`.
 
     NaN-free value and gradient at $x = 0$ (gradient $0$ there), see the module docstring.
-    With `smoothing` $= \varepsilon > 0$ the smooth surrogate
+    With a width `smoothing` $= \varepsilon > 0$ (None: exact) the smooth surrogate
     $x\,(x^2 + \varepsilon^2)^{(p-1)/2}$ is used instead (equal to $\lfloor x\rceil^p$ up to
     $O(\varepsilon^2/x^2)$ for $|x| \gg \varepsilon$, slope $\varepsilon^{p-1}$ at 0): for
-    gradient-based tuning only.
+    gradient-based tuning only (see `SMOOTHING_MODES`).
     """
-    if smoothing > 0.0:
+    if smoothing is not None:
         return x * (x * x + smoothing**2) ** ((num / den - 1.0) / 2.0)
     if num == 0:
         return jnp.sign(x)
@@ -211,9 +233,11 @@ class LevantDifferentiator(eqx.Module):
         lipschitz: $L > 0$, bound of $|f^{(n+1)} - u|$; an array.
         order: $n \ge 1$ (static).
         discretization: ``"euler"`` or ``"taylor"`` (Livne & Levant 2014) (static).
-        smoothing: $\varepsilon \ge 0$ (static). $0$ (default) is the exact differentiator;
-            $\varepsilon > 0$ replaces every $\lfloor\cdot\rceil^p$ by a smooth surrogate of
-            width $\varepsilon$ (see `_spow`), for a gradient path that sees the switching.
+        smoothing: $c \ge 0$ (static). $0$ (default) is the exact differentiator; $c > 0$
+            replaces the fractional powers by smooth surrogates (see `smoothing_mode`), for a
+            gradient path through the sampled differentiator.
+        smoothing_mode: ``"relative"`` (default) or ``"absolute"`` (static): the widths of the
+            surrogate (module docstring).
 
     Validation only inspects concrete values: when `lipschitz`/`gains` are JAX tracers
     (under jit/vmap/grad) only their shapes are checked.
@@ -224,6 +248,7 @@ class LevantDifferentiator(eqx.Module):
     order: int = eqx.field(static=True)
     discretization: str = eqx.field(static=True)
     smoothing: float = eqx.field(static=True)
+    smoothing_mode: str = eqx.field(static=True)
 
     def __init__(
         self,
@@ -232,10 +257,16 @@ class LevantDifferentiator(eqx.Module):
         gains: StateLike | None = None,
         discretization: str = "euler",
         smoothing: float = 0.0,
+        smoothing_mode: str = "relative",
     ):
         if not (isinstance(smoothing, int | float) and np.isfinite(smoothing) and smoothing >= 0):
             raise ValueError(f"smoothing: must be a Python float >= 0, got {smoothing!r}.")
+        if smoothing_mode not in SMOOTHING_MODES:
+            raise ValueError(
+                f"smoothing_mode: must be one of {SMOOTHING_MODES}, got {smoothing_mode!r}."
+            )
         self.smoothing = float(smoothing)
+        self.smoothing_mode = smoothing_mode
         order = _check_order(order)
         if discretization not in _DISCRETIZATIONS:
             raise ValueError(
@@ -274,25 +305,37 @@ class LevantDifferentiator(eqx.Module):
         exps = jnp.asarray([1.0 / (n + 1 - i) for i in range(n + 1)], dtype=self.gains.dtype)
         return self.gains * self.lipschitz**exps
 
-    def _injection_list(self, coeffs: Array, z: Array, sample: Array) -> list[Array]:
+    def _widths(self, dt) -> list:
+        r"""The smoothing width of each level's power (None: exact), see `SMOOTHING_MODES`."""
+        n, c = self.order, self.smoothing
+        if c == 0.0:
+            return [None] * (n + 1)
+        if self.smoothing_mode == "absolute":
+            return [c] * (n + 1)
+        if dt is None:
+            raise ValueError("smoothing_mode='relative' needs dt: its widths are c L dt**(n-i+1)")
+        # level i's power has exponent (n - i)/(n - i + 1); the last (the sign) stays exact
+        return [c * self.lipschitz * jnp.asarray(dt) ** (n - i + 1) for i in range(n)] + [None]
+
+    def _injection_list(self, coeffs: Array, z: Array, sample: Array, dt=None) -> list[Array]:
         n = self.order
-        eps = self.smoothing
-        w = coeffs[0] * _spow(sample - z[0], n, n + 1, eps)
+        widths = self._widths(dt)
+        w = coeffs[0] * _spow(sample - z[0], n, n + 1, widths[0])
         ws = [w]
         for i in range(1, n + 1):
-            w = coeffs[i] * _spow(w, n - i, n - i + 1, eps)
+            w = coeffs[i] * _spow(w, n - i, n - i + 1, widths[i])
             ws.append(w)
         return ws
 
-    def _injections(self, coeffs: Array, z: Array, sample: Array) -> Array:
-        return jnp.stack(self._injection_list(coeffs, z, sample))
+    def _injections(self, coeffs: Array, z: Array, sample: Array, dt=None) -> Array:
+        return jnp.stack(self._injection_list(coeffs, z, sample, dt))
 
     def _advance(self, coeffs, flow, z, sample, dt, u) -> tuple[Array, Array]:
         # Componentwise, stacked once at the end: under `vmap` a stack of the injection chain
         # w_0 -> w_1 -> ... that becomes the root of a fused loop is evaluated element by
         # element, each element recomputing the chain (and its powers) up to itself.
         n1 = self.order + 1
-        ws = self._injection_list(coeffs, z, sample)
+        ws = self._injection_list(coeffs, z, sample, dt)
         u = jnp.asarray(u, dtype=z.dtype)
         # zp = (z_0..z_n, u): the shifted entries zp[i + l] are z_{i+l}, zero past u.
         zp = [z[i] for i in range(n1)] + [u]
@@ -320,14 +363,15 @@ class LevantDifferentiator(eqx.Module):
         return z, sample
 
     # ------------------------------------------------------------------ public API
-    def injections(self, z: State, sample: ScalarLike) -> State:
+    def injections(self, z: State, sample: ScalarLike, dt: ScalarLike | None = None) -> State:
         r"""Injections $w_0, \dots, w_n$ for state `z` and measurement `sample` $= f(t_k)$.
 
         $w_0 = \lambda_0 L^{1/(n+1)}\lfloor f - z_0\rceil^{n/(n+1)}$,
         $w_i = \lambda_i L^{1/(n-i+1)}\lfloor w_{i-1}\rceil^{(n-i)/(n-i+1)}$.
+        `dt` is needed only by relative smoothing (its widths scale with the step).
         """
         z, sample = self._check_state(z, sample)
-        return self._injections(self._coefficients().astype(z.dtype), z, sample)
+        return self._injections(self._coefficients().astype(z.dtype), z, sample, dt)
 
     def step(
         self,

@@ -14,11 +14,15 @@ Cost. Every derivative is taken along the fields $f(x)$ and $g_j(x)$ at the poin
 $m$ input directions cost $m$ tangents of one batched `jvp` (never $n$). The quadrotor's
 terms (`lie_terms`) are computed per block of outputs at that block's own relative degree:
 the positions to order 4 and the yaw to order 2 only (yaw to order 4 costs three times as
-much as all three positions to order 4). The outputs are selected by slicing the state
-(`output(x) == x[0:4]`): XLA prunes everything a slice does not need, but not through a
-gather. For the same reason `decoupling_terms` selects with static indices, so a caller that
-builds the full table (`quadrotor_lie_derivatives`) and keeps only $b$, $\Delta$ compiles to
-about the cost of `lie_terms`. Taylor mode (`jax.experimental.jet` with the ODE recursion
+much as all three positions to order 4). The quadrotor path works on the state as a tuple
+of 14 scalars (`_as_tuple`), not on a `(14,)` array: the forward cost is the same, but the
+reverse-mode derivative of nested `jvp`s over an array turns every slice and `at[].set` into
+scatters and zero-filled cotangents (its VJP cost 80-140 times its forward pass), while over
+scalars the transposed program is as small as the forward one (about 2 times). A gradient
+of the closed loop through the linearizing controller depends on this. `decoupling_terms`
+selects with static indices, so a caller that builds the full table
+(`quadrotor_lie_derivatives`) and keeps only $b$, $\Delta$ compiles to about the cost of
+`lie_terms`. Taylor mode (`jax.experimental.jet` with the ODE recursion
 $x_{k+1} = [f(x(t))]_k / (k + 1)$) was measured and is slower here at these low orders: it
 carries all 14 states' series and multiplies by instantiated zero series of constants.
 """
@@ -33,12 +37,20 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._model import OUTPUT_NAMES, STATE_NAMES, QuadrotorParams, drift, input_matrix
+from ._model import (
+    N_INPUT,
+    OUTPUT_NAMES,
+    STATE_NAMES,
+    QuadrotorParams,
+    _quadrotor_rhs_parts,
+    drift,
+    input_matrix,
+)
 
 Field = Callable[[Array], Array]
 
 RELATIVE_DEGREE: tuple[int, int, int, int] = (4, 4, 4, 2)
-"""Vector relative degree of the quadrotor's outputs $(x_0, y_0, z_0, \\psi)$ (MODEL.md)."""
+"""Vector relative degree of the quadrotor's outputs $(x_0, y_0, z_0, \\psi)$ (`docs/model.md`)."""
 
 # The outputs are the first four states, so `output(x) == x[0:4]`; the quadrotor path slices
 # the state blockwise (a slice lets XLA drop what an output does not depend on).
@@ -162,33 +174,60 @@ def _nominal_fields(params: QuadrotorParams) -> tuple[Field, Callable[[Array], A
     return (lambda z: drift(z, params)), (lambda z: input_matrix(z, params))
 
 
-def _output_block(start: int, stop: int) -> Field:
-    """Outputs `start:stop` of `output`, as a slice of the state (`output(x) == x[0:4]`)."""
-    return lambda z: z[start:stop]
+# --------------------------------------------------------------------------------------
+# The quadrotor's terms, on the state as a tuple of 14 scalars
+# --------------------------------------------------------------------------------------
+# The nested `jvp`s below carry the state as a tuple of scalars, the form in which the plant
+# is stepped (`_quadrotor_rhs_parts`). On a (14,) array every component the model reads is a
+# slice of the state and every field a stack of its components; the reverse-mode derivative
+# of the nested `jvp`s then transposes each of those slices into a scatter into a zero
+# (14,) array and each stack into slices. On the tuple the same values are built without any
+# slice or stack (see the benchmark's Lie section for the cost of both).
+def _tuple_fields(params: QuadrotorParams, dtype):
+    r"""The drift $f$ and the input fields $g_j$ ($j = 0..3$) of the nominal model on tuples:
+    `f(xs) -> tuple of 14`, `g(xs, j) -> tuple of 14` ($\partial F / \partial \bar u_j$ by one
+    `jvp` in $\bar u$: exact, the model is affine in $\bar u$)."""
+    zero_u = jnp.zeros(N_INPUT, dtype)
+    zero_a = jnp.zeros(6, dtype)
+
+    def f(xs):
+        return _quadrotor_rhs_parts(xs, zero_u, zero_a, params)
+
+    def g(xs, j):
+        e = jnp.zeros(N_INPUT, dtype).at[j].set(1.0)
+        return jax.jvp(lambda u: _quadrotor_rhs_parts(xs, u, zero_a, params), (zero_u,), (e,))[1]
+
+    return f, g
 
 
-def quadrotor_lie_derivatives(
-    x: Float[Array, "14"], params: QuadrotorParams, order: int = 4
-) -> LieDerivatives:
-    r"""`lie_derivatives` for the quadrotor's nominal model (drift, input fields, outputs).
-
-    Computed per block of outputs (positions, yaw) and joined along the output axis: the
-    values equal `lie_derivatives(f, g, output, x, order)`, and a caller that uses only part
-    of the table (`decoupling_terms` needs the yaw only to order 2) compiles without the
-    rest."""
-    f, g = _nominal_fields(params)
-    blocks = [lie_derivatives(f, g, _output_block(a, b), x, order) for a, b in _OUTPUT_BLOCKS]
-    return LieDerivatives(
-        along_f=jnp.concatenate([blk.along_f for blk in blocks], axis=-1),
-        along_g=jnp.concatenate([blk.along_g for blk in blocks], axis=-1),
-    )
+def _tuple_output(start: int, stop: int):
+    """Outputs `start:stop` of the tuple state (`output(x) == x[0:4]`)."""
+    return lambda xs: tuple(xs[start:stop])
 
 
-def _top(f: Field, h: Field, k: int) -> Field:
-    r"""The function $x \mapsto L_f^k h(x)$ by `k` nested `jax.jvp` (the top order only)."""
+def _tuple_levels(f, h, k: int):
+    r"""$x \mapsto (h, L_f h, \dots, L_f^k h)(x)$ on tuples: a tuple of `k + 1` tuples."""
+
+    def raise_level(level):
+        def nxt(xs):
+            vals, tans = jax.jvp(level, (xs,), (f(xs),))
+            return (*vals, tans[-1])
+
+        return nxt
+
+    def level(xs):
+        return (h(xs),)
+
+    for _ in range(k):
+        level = raise_level(level)
+    return level
+
+
+def _tuple_top(f, h, k: int):
+    r"""$x \mapsto L_f^k h(x)$ on tuples, by `k` nested `jax.jvp` (the top order only)."""
 
     def raise_order(phi):
-        return lambda z: jax.jvp(phi, (z,), (f(z),))[1]
+        return lambda xs: jax.jvp(phi, (xs,), (f(xs),))[1]
 
     phi = h
     for _ in range(k):
@@ -196,15 +235,34 @@ def _top(f: Field, h: Field, k: int) -> Field:
     return phi
 
 
-def _top_terms(
-    f: Field, g: Callable[[Array], Array], h: Field, x: Float[Array, " n"], r: int
-) -> tuple[Float[Array, " p"], Float[Array, "p m"]]:
-    r"""$(L_f^r h,\ [L_{g_j} L_f^{r-1} h]_{ij})$ at `x`: one `jvp` of $L_f^{r-1} h$ batched
-    over the $1 + m$ directions $f(x), g_1(x), \dots, g_m(x)$ (the primal is shared)."""
-    phi = _top(f, h, r - 1)
-    directions = jnp.concatenate([f(x)[None], g(x).T], axis=0)
-    tangents = jax.vmap(lambda v: jax.jvp(phi, (x,), (v,))[1])(directions)  # (1 + m, p)
-    return tangents[0], tangents[1:].T
+def _as_tuple(x: Float[Array, " n"]) -> tuple[Array, ...]:
+    return tuple(x[i] for i in range(x.shape[0]))
+
+
+def quadrotor_lie_derivatives(
+    x: Float[Array, "14"], params: QuadrotorParams, order: int = 4
+) -> LieDerivatives:
+    r"""`lie_derivatives` for the quadrotor's nominal model (drift, input fields, outputs).
+
+    Computed per block of outputs (positions, yaw), on the state as a tuple of scalars, and
+    joined along the output axis: the values equal `lie_derivatives(f, g, output, x, order)`
+    to rounding, and a caller that uses only part of the table (`decoupling_terms` needs the
+    yaw only to order 2) compiles without the rest."""
+    if order < 1:
+        raise ValueError(f"order must be >= 1; got {order}")
+    xs = _as_tuple(x)
+    f, g = _tuple_fields(params, x.dtype)
+    directions = (f(xs), *(g(xs, j) for j in range(N_INPUT)))
+    along_f, along_g = [], []
+    for a, b in _OUTPUT_BLOCKS:
+        level = _tuple_levels(f, _tuple_output(a, b), order - 1)
+        vals = level(xs)
+        tans = [jax.jvp(level, (xs,), (d,))[1] for d in directions]
+        along_f.append(jnp.stack([jnp.stack(v) for v in (*vals, tans[0][-1])]))
+        along_g.append(jnp.stack([jnp.stack([jnp.stack(v) for v in t]) for t in tans[1:]]))
+    return LieDerivatives(
+        along_f=jnp.concatenate(along_f, axis=-1), along_g=jnp.concatenate(along_g, axis=-1)
+    )
 
 
 @jax.jit
@@ -219,16 +277,21 @@ def lie_terms(
     `jax.jvp` of the nominal model. `x` ordered as `STATE_NAMES`.
 
     Each block of outputs is differentiated only to its own degree: $L_f^3$ of the positions
-    and $L_f$ of the yaw, each once more along $f, g_1, \dots, g_4$ in one batched `jvp`. The
-    values equal `decoupling_terms(quadrotor_lie_derivatives(x, params), RELATIVE_DEGREE)`.
+    and $L_f$ of the yaw, each once more along $f, g_1, \dots, g_4$. The state is carried as a
+    tuple of scalars through the nested `jvp`s, so that the derivative of this function
+    (reverse mode, in gradient tuning) stays a small multiple of its value. The values equal
+    `decoupling_terms(quadrotor_lie_derivatives(x, params), RELATIVE_DEGREE)` to rounding.
     """
-    f, g = _nominal_fields(params)
-    parts = []
+    xs = _as_tuple(x)
+    f, g = _tuple_fields(params, x.dtype)
+    directions = (f(xs), *(g(xs, j) for j in range(N_INPUT)))
+    b, rows = [], []
     for start, stop in _OUTPUT_BLOCKS:
         degree = RELATIVE_DEGREE[start]
         if any(r != degree for r in RELATIVE_DEGREE[start:stop]):  # pragma: no cover
             raise AssertionError("an output block must have one relative degree")
-        parts.append(_top_terms(f, g, _output_block(start, stop), x, degree))
-    b = jnp.concatenate([part[0] for part in parts])
-    delta = jnp.concatenate([part[1] for part in parts], axis=0)
-    return b, delta
+        phi = _tuple_top(f, _tuple_output(start, stop), degree - 1)
+        tans = [jax.jvp(phi, (xs,), (d,))[1] for d in directions]
+        b.extend(tans[0])
+        rows.extend(jnp.stack([t[i] for t in tans[1:]]) for i in range(stop - start))
+    return jnp.stack(b), jnp.stack(rows)

@@ -34,13 +34,16 @@ RMS values over an empty window (a case failed before $T_s$) are NaN.
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
+from ._gains import describe_gains
 from ._model import OUTPUT_NAMES
+from ._simulation import STATUS_NAMES
 
 
 def decimated_steps(n_logs: int, every: int) -> np.ndarray:
@@ -248,8 +251,6 @@ PERCENTILES = (5, 25, 50, 75, 95, 99)
 def summary_table(ds, percentiles=PERCENTILES) -> str:
     """A text table: failure rate with its 95% Wilson interval, counts per status, and the
     percentiles of the scalar metrics over the cases that did not fail."""
-    from ._simulation import STATUS_NAMES
-
     status = ds.status.values
     n = status.size
     nf = int(np.sum(status != 0))
@@ -262,10 +263,6 @@ def summary_table(ds, percentiles=PERCENTILES) -> str:
         + ", ".join(f"{name} {int(np.sum(status == c))}" for c, name in enumerate(STATUS_NAMES)),
     ]
     if ds.attrs.get("gains"):
-        import json
-
-        from ._tuning import describe_gains
-
         lines.insert(1, f"gains: tuned, from {ds.attrs.get('gains_source') or '?'}: "
                         f"{describe_gains(json.loads(ds.attrs['gains']))}")  # fmt: skip
     ok = status == 0

@@ -77,6 +77,15 @@ from ._disturbances import (
     SumDisturbance,
     SwitchedSinusoid,
 )
+from ._gains import (
+    LOOP_GAINS_KEYS,
+    LOOP_GAINS_SHAPES,
+    describe_gains,
+    gains_record,
+    loop_from_gains,
+    loop_gains,
+    same_gains,
+)
 from ._metrics import METRIC_DIMS, METRIC_UNITS, MetricsAccumulator, decimated_steps
 from ._model import DISTURBANCE_NAMES, OUTPUT_NAMES, QuadrotorParams, hover_state
 from ._observer import HOSMObserver
@@ -105,7 +114,6 @@ from ._study import (
     parse_study,
     static_value,
 )
-from ._tuning import LOOP_GAINS_KEYS, describe_gains, gains_record, same_gains
 from ._turbulence import DrydenTurbulence
 
 CHUNK_RE = re.compile(r"cases_(\d{8})_(\d{8})\.nc$")
@@ -185,31 +193,20 @@ def build_case(
     The gains are those of $(s + p)^4 = s^4 + 4p s^3 + 6p^2 s^2 + 4p^3 s + p^4$ and
     $(s + q)^2$ with $p$, $q$ = ``controller.position_pole``, ``controller.yaw_pole``, and
     the observer's are the paper's with ``loop.filter_time_constant``; with `gains` (a
-    mapping with the keys `LOOP_GAINS_KEYS`, e.g. `TunableGains.to_dict()`) the observer's
-    $\gamma$, $\alpha$, filter time constant and the controller's $\lambda$ are these
-    instead (as `TunableGains.apply` sets them). The plant starts at rest in hover (thrust
+    mapping with the keys `LOOP_GAINS_KEYS`, as `loop_gains` gives them) the observer's
+    gains, filter time constants and the controller's $\lambda$ are these instead (as
+    `TunableGains.apply` sets them). The plant starts at rest in hover (thrust
     $m g$ of the true mass) at the initial position; the observer's initial errors are
     ``estimate_scale`` times the offsets."""
     params = QuadrotorParams(**{n: s[f"plant.{n}"] for n in PARAM_NAMES})
     nominal = QuadrotorParams(**{n: s[f"nominal.{n}"] for n in PARAM_NAMES})
-    if gains is None:
-        position, yaw = _pole_gains(s["controller.position_pole"], s["controller.yaw_pole"])
-        controller = ControllerGains(position=position, yaw=yaw)
-        observer = HOSMObserver(
-            lipschitz=s["loop.lipschitz"],
-            filter_time_constant=s["loop.filter_time_constant"],
-            discretization=statics["loop.discretization"],
-        )
-    else:
-        g = {k: jnp.asarray(gains[k], jnp.float64) for k in LOOP_GAINS_KEYS}
-        controller = ControllerGains(position=g["lambda_position"], yaw=g["lambda_yaw"])
-        observer = HOSMObserver(
-            gamma=g["gamma"],
-            alpha=g["alpha"],
-            lipschitz=s["loop.lipschitz"],
-            filter_time_constant=g["filter_time_constant"],
-            discretization=statics["loop.discretization"],
-        )
+    position, yaw = _pole_gains(s["controller.position_pole"], s["controller.yaw_pole"])
+    controller = ControllerGains(position=position, yaw=yaw)
+    observer = HOSMObserver(
+        lipschitz=s["loop.lipschitz"],
+        filter_time_constant=s["loop.filter_time_constant"],
+        discretization=statics["loop.discretization"],
+    )
     loop = ClosedLoop(
         nominal=nominal,
         controller=controller,
@@ -221,6 +218,8 @@ def build_case(
         tilt_limit=s["loop.tilt_limit"],
         divergence_bound=s["loop.divergence_bound"],
     )
+    if gains is not None:
+        loop = loop_from_gains(loop, gains)
     parts = []
     sp = "disturbance.sinusoid."
     parts.append(
@@ -335,16 +334,13 @@ def case_gains(inputs: dict, gains=None) -> dict[str, np.ndarray]:
         position, yaw = _pole_gains(
             inputs["controller.position_pole"], inputs["controller.yaw_pole"]
         )
-        values = dict(gamma=paper.gamma, alpha=paper.alpha,
-                      filter_time_constant=inputs["loop.filter_time_constant"],
-                      lambda_position=position, lambda_yaw=yaw)  # fmt: skip
+        tf = np.asarray(inputs["loop.filter_time_constant"], np.float64)
+        values = dict(position_gains=paper.position_gains, yaw_gains=paper.yaw_gains,
+                      filter_time_constant=np.broadcast_to(tf[:, None], (n, 4)),
+                      lambda_position=np.asarray(position)[:, None, :], lambda_yaw=yaw)  # fmt: skip
     else:
-        if not (isinstance(gains, dict) and all(k in gains for k in LOOP_GAINS_KEYS)):
-            gains = gains_record(gains)
-        values = {k: gains[k] for k in LOOP_GAINS_KEYS}
-    shapes = {"gamma": (4,), "alpha": (2,), "filter_time_constant": (), "lambda_position": (4,),
-              "lambda_yaw": (2,)}  # fmt: skip
-    return {k: np.broadcast_to(np.asarray(v, np.float64), (n, *shapes[k])).copy()
+        values = loop_gains(gains if isinstance(gains, dict) else gains_record(gains))
+    return {k: np.broadcast_to(np.asarray(v, np.float64), (n, *LOOP_GAINS_SHAPES[k])).copy()
             for k, v in values.items()}  # fmt: skip
 
 

@@ -1,4 +1,4 @@
-r"""The paper's high-order sliding-mode observer (equations (19)-(21); MODEL.md).
+r"""The paper's high-order sliding-mode observer (equations (19)-(21); `docs/model.md`).
 
 Per position axis, a third-order Levant differentiator with the known input $v_k$ (19)-(20):
 
@@ -24,7 +24,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
-from ._differentiator import LevantDifferentiator
+from ._differentiator import SMOOTHING_MODES, LevantDifferentiator
 from ._validation import check_choice, check_range
 
 DISCRETIZATIONS = ("euler", "taylor")
@@ -50,60 +50,138 @@ class ObserverState(eqx.Module):
         return jnp.concatenate([pos, yaw[None]], axis=0)
 
 
+def _gain_table(gamma, alpha):
+    r"""Per-axis Levant gains from the paper's $\gamma_{1..4}$ and $(\alpha_4, \alpha_6)$:
+    rows $x, y, z$ of $(\gamma_1, \gamma_2, \gamma_3, \alpha_4)$, and $(\gamma_4, \alpha_6)$."""
+    gamma, alpha = _f64(gamma), _f64(alpha)
+    row = jnp.concatenate([gamma[..., :3], alpha[..., :1]], axis=-1)
+    position = jnp.broadcast_to(row[..., None, :], (*row.shape[:-1], 3, 4))
+    yaw = jnp.stack([gamma[..., 3], alpha[..., 1]], axis=-1)
+    return position, yaw
+
+
+def _per_channel(x):
+    r"""A filter time constant per channel $(x, y, z, \psi)$: a scalar broadcasts to (4,)."""
+    x = _f64(x)
+    return jnp.broadcast_to(x, (4,)) if x.ndim == 0 else x
+
+
 class HOSMObserver(eqx.Module):
     r"""The paper's observer (20)-(21) with its disturbance-estimate filter.
 
+    Build it from the paper's gains, `HOSMObserver(gamma=..., alpha=...)`, shared by the three
+    position axes as in the paper, or per axis with `position_gains` and `yaw_gains`.
+
     **Fields**
 
-    - `gamma` $= (\gamma_1, \gamma_2, \gamma_3, \gamma_4)$, default $(3, 2.5, 1.5, 1.5)$, $> 0$.
-    - `alpha` $= (\alpha_4, \alpha_6)$, default $(1.1, 1.1)$, $> 0$.
+    - `position_gains` (3, 4) $> 0$: rows $x, y, z$, each the Levant gains
+      $(\gamma_1, \gamma_2, \gamma_3, \alpha_4)$ of that axis's third-order differentiator;
+      from `gamma`, `alpha` every row is $(\gamma_1, \gamma_2, \gamma_3, \alpha_4)$.
+    - `yaw_gains` (2,) $> 0$: $(\gamma_4, \alpha_6)$ of the yaw differentiator.
     - `lipschitz` $= (L_{xyz}, L_\psi)$, default $(1, 1)$, $> 0$: scales the gains as in
       Levant's differentiator.
-    - `filter_time_constant` [s], default 0.05, $> 0$: the low-pass filter of $z_4, z_6$ (not
-      given in the paper).
+    - `filter_time_constant` [s] (4,), one per channel $x, y, z, \psi$ (a scalar is shared),
+      default 0.05, $> 0$: the low-pass filter of $z_4, z_6$ (not given in the paper).
     - `discretization` (static): `"euler"` (the paper's implied explicit Euler) or
       `"taylor"` (Taylor-augmented, Levant's accuracy).
-    - `smoothing` (static) $\ge 0$: 0 is the exact observer; $\varepsilon > 0$ smooths every
-      $|\cdot|^p \operatorname{sign}$ with width $\varepsilon$ (the gradient path of tuning).
+    - `smoothing` (static) $\ge 0$ and `smoothing_mode` (static, `"relative"` or
+      `"absolute"`): 0 is the exact observer; $c > 0$ is the smooth surrogate of tuning's
+      gradient path (`LevantDifferentiator`).
+
+    Constructor defaults are the paper's: $\gamma = (3, 2.5, 1.5, 1.5)$, $\alpha = (1.1, 1.1)$.
     """
 
-    gamma: Float[Array, "*batch 4"] = eqx.field(default=(3.0, 2.5, 1.5, 1.5), converter=_f64)
-    alpha: Float[Array, "*batch 2"] = eqx.field(default=(1.1, 1.1), converter=_f64)
-    lipschitz: Float[Array, "*batch 2"] = eqx.field(default=(1.0, 1.0), converter=_f64)
-    filter_time_constant: Float[Array, "*batch"] = eqx.field(default=0.05, converter=_f64)
-    discretization: str = eqx.field(default="euler", static=True)
-    smoothing: float = eqx.field(default=0.0, static=True)
+    position_gains: Float[Array, "*batch 3 4"]
+    yaw_gains: Float[Array, "*batch 2"]
+    lipschitz: Float[Array, "*batch 2"]
+    filter_time_constant: Float[Array, "*batch 4"]
+    discretization: str = eqx.field(static=True)
+    smoothing: float = eqx.field(static=True)
+    smoothing_mode: str = eqx.field(static=True)
+
+    def __init__(
+        self,
+        gamma: ArrayLike = (3.0, 2.5, 1.5, 1.5),
+        alpha: ArrayLike = (1.1, 1.1),
+        lipschitz: ArrayLike = (1.0, 1.0),
+        filter_time_constant: ArrayLike = 0.05,
+        discretization: str = "euler",
+        smoothing: float = 0.0,
+        smoothing_mode: str = "relative",
+        *,
+        position_gains: ArrayLike | None = None,
+        yaw_gains: ArrayLike | None = None,
+    ):
+        check_range("HOSMObserver.gamma", gamma, low=0.0)
+        check_range("HOSMObserver.alpha", alpha, low=0.0)
+        g, a = _f64(gamma), _f64(alpha)
+        if g.shape[-1:] != (4,) or a.shape[-1:] != (2,):
+            raise ValueError(
+                "HOSMObserver.gamma must have 4 entries and HOSMObserver.alpha 2; got shapes "
+                f"{g.shape} and {a.shape}"
+            )
+        position, yaw = _gain_table(g, a)
+        self.position_gains = position if position_gains is None else _f64(position_gains)
+        self.yaw_gains = yaw if yaw_gains is None else _f64(yaw_gains)
+        self.lipschitz = _f64(lipschitz)
+        self.filter_time_constant = _per_channel(filter_time_constant)
+        self.discretization = discretization
+        self.smoothing = smoothing
+        self.smoothing_mode = smoothing_mode
 
     def __check_init__(self):
         check_range("HOSMObserver.smoothing", self.smoothing, low=0.0, low_inclusive=True)
-        check_range("HOSMObserver.gamma", self.gamma, low=0.0)
-        check_range("HOSMObserver.alpha", self.alpha, low=0.0)
+        check_choice("HOSMObserver.smoothing_mode", self.smoothing_mode, SMOOTHING_MODES)
+        check_range("HOSMObserver.position_gains", self.position_gains, low=0.0)
+        check_range("HOSMObserver.yaw_gains", self.yaw_gains, low=0.0)
         check_range("HOSMObserver.lipschitz", self.lipschitz, low=0.0)
         check_range("HOSMObserver.filter_time_constant", self.filter_time_constant, low=0.0)
         check_choice("HOSMObserver.discretization", self.discretization, DISCRETIZATIONS)
-        if self.gamma.shape[-1:] != (4,) or self.alpha.shape[-1:] != (2,):
+        if self.position_gains.shape[-2:] != (3, 4) or self.yaw_gains.shape[-1:] != (2,):
             raise ValueError(
-                "HOSMObserver.gamma must have 4 entries and HOSMObserver.alpha 2; got shapes "
-                f"{self.gamma.shape} and {self.alpha.shape}"
+                "HOSMObserver.position_gains must have shape (3, 4) (rows x, y, z: gamma_1, "
+                "gamma_2, gamma_3, alpha_4) and HOSMObserver.yaw_gains 2 entries (gamma_4, "
+                f"alpha_6); got {self.position_gains.shape} and {self.yaw_gains.shape}"
+            )
+        if self.filter_time_constant.shape[-1:] != (4,):
+            raise ValueError(
+                "HOSMObserver.filter_time_constant must be a scalar or have 4 entries (x, y, z, "
+                f"psi); got shape {self.filter_time_constant.shape}"
             )
 
-    def differentiators(self) -> tuple[LevantDifferentiator, LevantDifferentiator]:
-        """The position (order 3) and yaw (order 1) differentiators with these gains."""
-        pos = LevantDifferentiator(
-            order=3,
-            lipschitz=self.lipschitz[0],
-            gains=jnp.concatenate([self.gamma[:3], self.alpha[:1]]),
-            discretization=self.discretization,
-            smoothing=self.smoothing,
+    @property
+    def gamma(self) -> Float[Array, "*batch 4"]:
+        r"""$(\gamma_1, \gamma_2, \gamma_3)$ of the $x$ axis and $\gamma_4$: the paper's gains
+        when the three axes share theirs."""
+        return jnp.concatenate([self.position_gains[..., 0, :3], self.yaw_gains[..., :1]], -1)
+
+    @property
+    def alpha(self) -> Float[Array, "*batch 2"]:
+        r"""$\alpha_4$ of the $x$ axis and $\alpha_6$ (the paper's when the axes share them)."""
+        return jnp.stack([self.position_gains[..., 0, 3], self.yaw_gains[..., 1]], axis=-1)
+
+    def differentiators(self) -> tuple[LevantDifferentiator, ...]:
+        """The differentiators of the $x$, $y$, $z$ (order 3) and yaw (order 1) channels."""
+        pos = tuple(
+            LevantDifferentiator(
+                order=3,
+                lipschitz=self.lipschitz[0],
+                gains=self.position_gains[i],
+                discretization=self.discretization,
+                smoothing=self.smoothing,
+                smoothing_mode=self.smoothing_mode,
+            )
+            for i in range(3)
         )
         yaw = LevantDifferentiator(
             order=1,
             lipschitz=self.lipschitz[1],
-            gains=jnp.stack([self.gamma[3], self.alpha[1]]),
+            gains=self.yaw_gains,
             discretization=self.discretization,
             smoothing=self.smoothing,
+            smoothing_mode=self.smoothing_mode,
         )
-        return pos, yaw
+        return (*pos, yaw)
 
     def init(
         self,
@@ -132,10 +210,11 @@ class HOSMObserver(eqx.Module):
         Returns the new state and the raw injections $(z_4^x, z_4^y, z_4^z, z_6)$ used at
         this step (their filtered values are in `state.filtered`).
         """
-        pos_diff, yaw_diff = self.differentiators()
+        *pos_diff, yaw_diff = self.differentiators()
         # One differentiator per axis, unrolled: a `vmap` over the three axes would make the
         # axis the innermost (unit-stride) dimension of every fused loop under the case batch.
-        steps = [pos_diff.step(state.position[i], measurement[i], dt, v[i]) for i in range(3)]
+        steps = [d.step(state.position[i], measurement[i], dt, v[i])
+                 for i, d in enumerate(pos_diff)]  # fmt: skip
         pos = jnp.stack([z for z, _ in steps])
         w_pos = jnp.stack([w for _, w in steps])
         yaw, w_yaw = yaw_diff.step(state.yaw, measurement[3], dt, v[3])

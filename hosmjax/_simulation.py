@@ -31,7 +31,7 @@ from ._compile import backend_compiler_options
 from ._controller import ControllerGains, inner_loop, outer_loop
 from ._disturbances import AbstractDisturbance, NoDisturbance
 from ._fastmath import cos
-from ._lie import RELATIVE_DEGREE, decoupling_terms, flow_derivatives, quadrotor_lie_derivatives
+from ._lie import flow_derivatives, lie_terms, quadrotor_lie_derivatives
 from ._model import (
     QuadrotorParams,
     _quadrotor_rhs_parts,
@@ -152,7 +152,7 @@ def true_output_derivatives(
     t: Float[Array, ""], x: Float[Array, "14"], u: Float[Array, "4"], args: PlantArgs
 ) -> Float[Array, "5 4"]:
     r"""$y^{(k)}(t)$, $k = 0..4$, of the true disturbed plant at the applied input, by nested
-    `jax.jvp` along the time-augmented field $(1, F(t, x, \bar u))$ (MODEL.md: ground truth).
+    `jax.jvp` along the time-augmented field $(1, F(t, x, \bar u))$ (`docs/model.md`, Ground truth).
 
     Row 4 for yaw is $\psi''''$; the lumped disturbance uses $\psi''$ (row 2)."""
 
@@ -482,7 +482,7 @@ def _step(loop, case, config, carry, k, wind_process):
     v = outer_loop(loop.controller, err, _top_derivative(yd), zf)
 
     x_in, rec_ok = _inner_state(loop, x, y_est)
-    b, delta = decoupling_terms(quadrotor_lie_derivatives(x_in, loop.nominal), RELATIVE_DEGREE)
+    b, delta = lie_terms(x_in, loop.nominal)
     ok = (
         rec_ok
         & (jnp.abs(x_in[12]) > loop.zeta_min)

@@ -1,53 +1,98 @@
-r"""Differentiable gain tuning through the simulated closed loop.
+r"""Gain tuning through the simulated closed loop: gradients, CMA-ES and random search.
 
-The tuned design is a `TunableGains` pytree in unconstrained coordinates, so that every
-candidate is admissible by construction:
+**Objective.** A case's objective over the horizon $[0, T]$, after a settling window $t_s$, is
 
-$$\gamma_i = e^{g_i},\quad \alpha_j = e^{a_j},\quad T_f = e^{\tau},\quad
-p_k = -e^{\rho_k}\ \text{(closed-loop poles)},$$
-
-and the controller gains $\lambda$ are the coefficients of $\prod_k (s - p_k)$ (Hurwitz
-for every candidate). Which gains are tuned and which are frozen is a boolean pytree of the
-same structure (`eqx.partition`).
-
-The objective of a case over the horizon $[0, T]$, after a settling window $t_s$, is
-
-$$J = w_e \frac{1}{T - t_s}\int_{t_s}^{T} \|e_{xyz}\|^2 dt
+$$J_i = w_e \frac{1}{T - t_s}\int_{t_s}^{T} \|e_{xyz}\|^2 dt
  + w_o \frac{1}{T}\int_0^T \|\hat x_{1,2} - x_{1,2}\|^2 dt
- + w_u \frac{1}{T}\int_0^T \|\bar u\|^2 dt + w_c\, \mathrm{TV}(F)/T + w_f\, \phi,$$
+ + w_u \frac{1}{T}\int_0^T \|\bar u\|^2 dt + w_c\, \frac{\mathrm{TV}_i(F)}{T} + w_f\, \phi_i,$$
 
-($\mathrm{TV}(F) = \sum_k \|F_{k+1} - F_k\|_1$ the rotor forces' total variation, $\phi$ the
-fraction of the horizon lost to a failure), aggregated over the batch by the mean, the
-CVaR at level $\beta$ (mean of the worst $1 - \beta$ fraction) or a smooth maximum
-$\kappa \log \frac1N \sum e^{J_i/\kappa}$.
+with $\mathrm{TV}(F) = \sum_k \|F_{k+1} - F_k\|_1$ the rotor forces' total variation over every
+sampling step and $\phi$ the fraction of the horizon lost to a failure. A batch's objective is
+the aggregate of its cases' (mean, CVaR at level $\beta$ or a smooth maximum) plus a soft
+constraint on its mean chattering, $w_p \max(0, \overline{\mathrm{TV}/T}/\text{limit} - 1)^2$
+(`batch_objective`).
 
-The exact loop has `sign` and $|\cdot|^p$ terms whose pathwise derivative ignores the
-switching; gradients are therefore taken through the observer's smooth surrogate of width
-`smoothing` (`HOSMObserver.smoothing`), and every candidate is *evaluated* on the exact loop.
-Memory on long horizons is bounded by rematerialisation: the horizon is cut into segments,
-each wrapped in `jax.checkpoint`, so the backward pass stores one carry per segment and
-recomputes one segment at a time.
+**Why the loop is not differentiated as it is.** The sampled observer's fractional powers
+$|x|^p$, $p < 1$, have unbounded slopes where their arguments chatter about zero, and the
+pathwise derivative of the exact loop grows without bound. Gradients are therefore taken
+through a surrogate (`Tuner.smoothing`): with the default relative smoothing
+(`LevantDifferentiator`) only the fractional powers are smoothed, at widths $c L \tau^{k}$
+scaled to their arguments' sampled steady state, while the last injection keeps its exact
+sign, so the surrogate chatters like the exact loop: its values agree with the exact loop's to
+a fraction of a percent and its chattering gradient with the exact one's central differences
+(the README's tuning section has the measurement, and the former surrogate, which smoothed the
+sign too and lost the chattering). Its tracking gradient is still biased: the sign's
+derivative is zero, so it does not see how the sliding mode's equivalent injection moves with
+the design.
+
+**Gradient estimates** (`estimate_gradient`). The surrogate's first-order (FO) gradient, per
+case (one reverse pass over a batched design); a zeroth-order (ZO) estimate on the exact loop,
+each case's design perturbed on its own (antithetic Gaussian smoothing over the batch, one
+batched exact simulation of $2N$ cases): with $u_i = (J_i(\theta + \sigma\delta_i) -
+J_i(\theta - \sigma\delta_i))/(2\sigma)$, $\delta_i \sim N(0, I)$, the samples $u_i \delta_i$
+are unbiased for the gradient of the $\sigma$-smoothed exact objective; and their blend, the
+$\alpha$-order estimator of
+
+    H.J.T. Suh, M. Simchowitz, K. Zhang, R. Tedrake, "Do differentiable simulators give
+    better policy gradients?", ICML 2022,
+
+$\hat g_\alpha = \alpha \hat g_1 + (1 - \alpha) \hat g_0$. There the FO gradients $x_i$ serve as
+a control variate of the ZO samples, $y_i = x_i + (u_i - \delta_i^\top x_i)\,\delta_i$ (unbiased
+like $u_i\delta_i$, spread only by the FO's error along $\delta_i$), and with $\hat g_1 = \bar
+x$, $\hat g_0 = \bar y$, $D = \hat g_1 - \hat g_0$ the weight minimises the estimated mean
+squared error of the blend (`blend`):
+
+$$\alpha = \operatorname{clip}\Big(\frac{-\operatorname{tr}\operatorname{Cov}(\hat g_0, D)}
+{\|b\|^2 + \operatorname{tr}\operatorname{Var}(D)}, 0, 1\Big),\qquad
+\|b\|^2 = \max\big(0, \|D\|^2 - \operatorname{tr}\operatorname{Var}(D)\big)$$
+
+(Suh et al. select $\alpha$ by a bias tolerance and a confidence interval on $\hat g_0$; this is
+the same trade-off in mean-squared-error form). The chattering constraint's gradient is the
+surrogate's (FO) one in every estimator but the pure ZO one.
+
+**Steps and exact-loop acceptance** (`tune_gradient`). Near the chattering limit, a step that
+lowers the other terms would raise the chattering into a penalty far steeper than they are;
+the step direction is then the objective's gradient with its component along the chattering
+gradient removed (gradient projection onto the constraint's tangent), plus the penalty's own
+gradient beyond the limit. An optax transformation (default: the direction normalised) turns it
+into a step, and `optax.scale_by_backtracking_linesearch` sets its length with the *exact*
+loop's training objective as the line search's value; a step is kept only if that objective
+falls, so the exact training objective is monotone over accepted steps by construction. The
+pathwise derivative of a case through a long chattering horizon can blow up (its
+sensitivities grow exponentially where the sliding mode is lost); each case's gradient is
+clipped at a multiple of the median norm (`clip_rows`), and where the batch's gradient has
+exploded all the same, or two line searches along one gradient failed, the iteration takes
+the exact loop's ZO estimate instead. The best gains on a validation batch (exact loop) are
+returned.
+
+**Memory.** Each step is rematerialised in the reverse pass (`jax.checkpoint`): one carry per
+step is kept, and one step's intermediates at a time; `segment` also rematerialises segments
+(one carry per segment, at the price of a second forward replay).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import time
+import tomllib
 from collections.abc import Callable
 from pathlib import Path
 
+import cma
 import equinox as eqx
 import jax
 import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import optax
-from jaxtyping import Array, ArrayLike, Float
+from jaxtyping import Array, Float
 
 from ._compile import backend_compiler_options
-from ._controller import ControllerGains, poly_from_poles
-from ._observer import HOSMObserver
+from ._differentiator import SMOOTHING_MODES
+from ._gains import TUNABLE, TunableGains, save_gains, tune_mask
+from ._montecarlo import build_case, group_config, sample_inputs
 from ._simulation import (
     STATUS_OK,
     Case,
@@ -57,218 +102,23 @@ from ._simulation import (
     initial_state,
     wind_process,
 )
+from ._study import parse_study
 from ._validation import check_choice, check_range
 
 AGGREGATES = ("mean", "cvar", "smoothmax")
 GRADIENT_MODES = ("reverse", "forward")
-
-
-def _log(x) -> Array:
-    return jnp.log(jnp.asarray(x, jnp.float64))
-
-
-class TunableGains(eqx.Module):
-    r"""Observer and controller gains in unconstrained (log) coordinates.
-
-    Build with `TunableGains.from_values(...)` or `TunableGains.paper()`; read back with the
-    properties `gamma`, `alpha`, `filter_time_constant`, `position_poles`, `yaw_poles`.
-    Only real closed-loop poles are represented.
-    """
-
-    log_gamma: Float[Array, "4"]
-    log_alpha: Float[Array, "2"]
-    log_filter_time_constant: Float[Array, ""]
-    log_position_rates: Float[Array, "4"]
-    log_yaw_rates: Float[Array, "2"]
-
-    @classmethod
-    def from_values(
-        cls,
-        gamma: ArrayLike = (3.0, 2.5, 1.5, 1.5),
-        alpha: ArrayLike = (1.1, 1.1),
-        filter_time_constant: float = 0.05,
-        position_poles: ArrayLike = (-5.0,) * 4,
-        yaw_poles: ArrayLike = (-5.0,) * 2,
-    ) -> TunableGains:
-        """From positive gains and negative real poles (ValueError otherwise)."""
-        check_range("gamma", gamma, low=0.0)
-        check_range("alpha", alpha, low=0.0)
-        check_range("filter_time_constant", filter_time_constant, low=0.0)
-        check_range("position_poles", position_poles, high=0.0)
-        check_range("yaw_poles", yaw_poles, high=0.0)
-        return cls(
-            log_gamma=_log(gamma),
-            log_alpha=_log(alpha),
-            log_filter_time_constant=_log(filter_time_constant),
-            log_position_rates=_log(-np.asarray(position_poles, np.float64)),
-            log_yaw_rates=_log(-np.asarray(yaw_poles, np.float64)),
-        )
-
-    @classmethod
-    def paper(cls) -> TunableGains:
-        """The paper's gains: $\\gamma = (3, 2.5, 1.5, 1.5)$, $\\alpha = 1.1$, poles at -5."""
-        return cls.from_values()
-
-    @property
-    def gamma(self):
-        return jnp.exp(self.log_gamma)
-
-    @property
-    def alpha(self):
-        return jnp.exp(self.log_alpha)
-
-    @property
-    def filter_time_constant(self):
-        return jnp.exp(self.log_filter_time_constant)
-
-    @property
-    def position_poles(self):
-        return -jnp.exp(self.log_position_rates)
-
-    @property
-    def yaw_poles(self):
-        return -jnp.exp(self.log_yaw_rates)
-
-    def apply(self, loop: ClosedLoop, smoothing: float = 0.0) -> ClosedLoop:
-        """`loop` with these gains (and the observer's `smoothing` width)."""
-        controller = ControllerGains(
-            position=poly_from_poles(self.position_poles), yaw=poly_from_poles(self.yaw_poles)
-        )
-        observer = HOSMObserver(
-            gamma=self.gamma,
-            alpha=self.alpha,
-            lipschitz=loop.observer.lipschitz,
-            filter_time_constant=self.filter_time_constant,
-            discretization=loop.observer.discretization,
-            smoothing=smoothing,
-        )
-        return eqx.tree_at(lambda lp: (lp.controller, lp.observer), loop, (controller, observer))
-
-    def to_dict(self) -> dict:
-        """Plain values (JSON): gains, filter constant, poles and the resulting lambdas."""
-        lam_p = poly_from_poles(self.position_poles)
-        lam_y = poly_from_poles(self.yaw_poles)
-        return {
-            "gamma": np.asarray(self.gamma).tolist(),
-            "alpha": np.asarray(self.alpha).tolist(),
-            "filter_time_constant": float(self.filter_time_constant),
-            "position_poles": np.asarray(self.position_poles).tolist(),
-            "yaw_poles": np.asarray(self.yaw_poles).tolist(),
-            "lambda_position": np.asarray(lam_p).tolist(),
-            "lambda_yaw": np.asarray(lam_y).tolist(),
-        }
-
-    @classmethod
-    def from_dict(cls, d: dict) -> TunableGains:
-        """Inverse of `to_dict` (the lambdas are recomputed from the poles)."""
-        return cls.from_values(
-            gamma=d["gamma"],
-            alpha=d["alpha"],
-            filter_time_constant=d["filter_time_constant"],
-            position_poles=d["position_poles"],
-            yaw_poles=d["yaw_poles"],
-        )
-
-
-def save_gains(gains: TunableGains, path: str | Path) -> Path:
-    """Write `gains` as JSON (loadable by `load_gains`, and by the CLI's `--gains`)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(gains.to_dict(), indent=2))
-    return path
-
-
-GAINS_KEYS = ("gamma", "alpha", "filter_time_constant", "position_poles", "yaw_poles")
-"""The keys a gains file must hold (`TunableGains.to_dict` also writes the lambdas)."""
-LOOP_GAINS_KEYS = ("gamma", "alpha", "filter_time_constant", "lambda_position", "lambda_yaw")
-"""The values a closed loop takes from a gains record (`build_case(..., gains=...)`)."""
-
-
-def load_gains(path: str | Path) -> TunableGains:
-    """Read gains written by `save_gains` (ValueError naming the file if it cannot be read,
-    is not JSON or lacks a key)."""
-    try:
-        d = json.loads(Path(path).read_text())
-    except OSError as exc:
-        raise ValueError(f"cannot read the gains file {path}: {exc.strerror or exc}") from None
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"gains file {path} is not valid JSON: {exc}") from None
-    if not isinstance(d, dict):
-        raise ValueError(f"gains file {path} must hold a JSON object")
-    missing = set(GAINS_KEYS) - set(d)
-    if missing:
-        raise ValueError(f"gains file {path} lacks the keys {sorted(missing)}")
-    return TunableGains.from_dict(d)
-
-
-def resolve_gains(gains) -> tuple[TunableGains | None, str | None]:
-    """Gains given as None, a `TunableGains`, a dict (`TunableGains.to_dict`) or the path of
-    a gains file (`save_gains`, `hosmjax tune`); returns them and where they came from (the
-    path as given, or a description)."""
-    if gains is None:
-        return None, None
-    if isinstance(gains, TunableGains):
-        return gains, "TunableGains object"
-    if isinstance(gains, dict):
-        missing = set(GAINS_KEYS) - set(gains)
-        if missing:
-            raise ValueError(f"gains dict lacks the keys {sorted(missing)}")
-        return TunableGains.from_dict(gains), "dict"
-    return load_gains(gains), str(gains)
-
-
-def gains_record(gains, source: str | None = None) -> dict | None:
-    """The plain record of `gains` (anything `resolve_gains` takes): `to_dict()` plus
-    ``"source"``. It is a valid gains file itself (`load_gains` ignores ``source``)."""
-    g, src = resolve_gains(gains)
-    if g is None:
-        return None
-    return {**g.to_dict(), "source": src if source is None else source}
-
-
-def same_gains(a: dict, b: dict, rtol: float = 1e-12) -> bool:
-    """Whether two gains records hold the same gains (to `rtol`: a record read back and
-    re-exported may differ in the last bit through the log coordinates)."""
-    for k in GAINS_KEYS:
-        x, y = np.asarray(a[k], np.float64), np.asarray(b[k], np.float64)
-        if x.shape != y.shape or not np.allclose(x, y, rtol=rtol, atol=0.0):
-            return False
-    return True
-
-
-def describe_gains(d: dict) -> str:
-    """One line naming the gains of a record: gamma, alpha, filter constant, poles."""
-
-    def vec(v):
-        return "(" + ", ".join(f"{x:.6g}" for x in np.ravel(np.asarray(v, np.float64))) + ")"
-
-    return (
-        f"gamma = {vec(d['gamma'])}, alpha = {vec(d['alpha'])}, filter time constant "
-        f"{float(d['filter_time_constant']):.6g} s, position poles {vec(d['position_poles'])}, "
-        f"yaw poles {vec(d['yaw_poles'])}"
-    )
-
-
-def tune_mask(
-    gamma: bool = True,
-    alpha: bool = True,
-    filter_time_constant: bool = False,
-    position_poles: bool = True,
-    yaw_poles: bool = True,
-) -> TunableGains:
-    """A boolean pytree saying which gains are tuned (True) and which are frozen."""
-    return TunableGains(
-        log_gamma=gamma, log_alpha=alpha, log_filter_time_constant=filter_time_constant,
-        log_position_rates=position_poles, log_yaw_rates=yaw_poles,
-    )  # fmt: skip
+ESTIMATORS = ("first", "blend", "zeroth")
+"""`estimate_gradient`: the surrogate's FO gradient, the $\\alpha$-blend, the exact loop's ZO."""
+METHODS = ("gradient", "cma", "random")
 
 
 class ObjectiveWeights(eqx.Module):
     """Weights of the objective's terms (see the module docstring); all $\\ge 0$.
 
     `chattering_limit` [N/s] with `chattering_penalty` $w_p$ adds
-    $w_p \\max(0, \\mathrm{TV}/T / \\text{limit} - 1)^2$: a soft constraint on the rotor
-    forces' total variation per second (0: off)."""
+    $w_p \\max(0, \\overline{\\mathrm{TV}/T} / \\text{limit} - 1)^2$ to a batch's objective: a
+    soft constraint on the rotor forces' total variation per second, averaged over the batch's
+    cases (0: off)."""
 
     tracking: float = 1.0
     estimation: float = 0.0
@@ -280,9 +130,8 @@ class ObjectiveWeights(eqx.Module):
     chattering_penalty: float = 0.0
 
     def __check_init__(self):
-        for name in ("tracking", "estimation", "effort", "chattering", "failure", "settle",
-                     "chattering_limit", "chattering_penalty"):
-            check_range(f"ObjectiveWeights.{name}", getattr(self, name), low=0.0,
+        for f in dataclasses.fields(self):
+            check_range(f"ObjectiveWeights.{f.name}", getattr(self, f.name), low=0.0,
                         low_inclusive=True)  # fmt: skip
 
 
@@ -293,7 +142,7 @@ class CaseMetrics(eqx.Module):
     peak_tracking: Array  # peak position error after the settling window [m]
     mse_estimation: Array  # mean squared position+velocity estimation error
     mean_effort: Array  # mean ||ubar||^2
-    chattering: Array  # rotor-force total variation per second [N/s]
+    chattering: Array  # rotor-force total variation per second [N/s], over every step
     failed: Array  # status != ok
     lost_fraction: Array  # fraction of the horizon after a failure
 
@@ -303,23 +152,26 @@ def run_metrics(
     case: Case,
     config: SimulationConfig,
     settle: float = 2.0,
-    segment: int = 200,
+    segment: int | None = None,
     checkpoint: bool = True,
 ) -> CaseMetrics:
     r"""Simulate one case and accumulate the tuning metrics on the fly (no trajectory kept).
 
-    On a smoothed loop (`loop.observer.smoothing` $> 0$) the rotor forces' total variation
-    uses the same width in a smooth $|\cdot|$. The horizon is scanned in segments of
-    `segment` steps; with `checkpoint` each segment is
-    rematerialised in the backward pass (`jax.checkpoint`), so reverse-mode memory is one
-    carry per segment plus one segment's intermediates.
+    The rotor forces' total variation is summed over every sampling step with the exact
+    $|\cdot|$ (its derivative is the bounded $\operatorname{sign}$); only the observer's
+    absolute smoothing (`smoothing_mode="absolute"`, the former surrogate) smooths it too, at
+    the observer's width. With `checkpoint` each step is rematerialised in the backward pass
+    (`jax.checkpoint`): reverse mode keeps one carry per step and one step's intermediates at
+    a time. With `segment` (a number of steps) the horizon is scanned in segments that are
+    rematerialised too: one carry per segment is kept, at the price of a second forward replay
+    of each segment in the backward pass.
     """
     n = config.n_steps
-    segment = math.gcd(n, segment)
-    dt = config.dt
+    segment = n if segment is None else math.gcd(n, segment)
     process = wind_process(case, config)
-    k_settle = int(round(settle / dt))
-    eps = loop.observer.smoothing  # the smoothed loop also smooths |dF| in the total variation
+    k_settle = int(round(settle / config.dt))
+    obs = loop.observer
+    eps = obs.smoothing if obs.smoothing_mode == "absolute" else 0.0
 
     def step(c, k):
         carry, acc = c
@@ -338,18 +190,21 @@ def run_metrics(
         }
         return (carry, acc), None
 
+    if checkpoint:
+        step = jax.checkpoint(step)
+
     def seg(c, i):
         ks = i * segment + jnp.arange(segment)
         return jax.lax.scan(step, c, ks)[0], None
 
-    if checkpoint:
+    if checkpoint and segment < n:
         seg = jax.checkpoint(seg)
     zero = jnp.zeros((), jnp.float64)
     acc0 = {"se": zero, "peak": zero, "est": zero, "effort": zero, "tv": zero,
             "prev": jnp.zeros(4, jnp.float64)}  # fmt: skip
     (final, acc), _ = jax.lax.scan(seg, (initial_state(loop, case, process), acc0),
                                    jnp.arange(n // segment))  # fmt: skip
-    duration = n * dt
+    duration = n * config.dt
     failed = final.status != STATUS_OK
     lost = jnp.where(failed, 1.0 - jnp.minimum(final.fail_time, duration) / duration, 0.0)
     return CaseMetrics(
@@ -364,7 +219,7 @@ def run_metrics(
 
 
 def _abs(x, eps: float):
-    """$|x|$, or its smooth surrogate $\\sqrt{x^2 + \varepsilon^2} - \varepsilon$ when
+    r"""$|x|$, or its smooth surrogate $\sqrt{x^2 + \varepsilon^2} - \varepsilon$ when
     $\varepsilon > 0$."""
     if eps > 0.0:
         return jnp.sqrt(x * x + eps * eps) - eps
@@ -372,19 +227,23 @@ def _abs(x, eps: float):
 
 
 def case_objective(m: CaseMetrics, w: ObjectiveWeights) -> Array:
-    """The per-case objective $J$ from its metrics."""
+    """The per-case objective $J_i$ from its metrics (the chattering constraint, which acts on
+    the batch's mean, is `constraint_penalty`)."""
     return (
         w.tracking * m.mse_tracking
         + w.estimation * m.mse_estimation
         + w.effort * m.mean_effort
         + w.chattering * m.chattering
         + w.failure * m.lost_fraction
-        + (
-            w.chattering_penalty * jnp.maximum(m.chattering / w.chattering_limit - 1.0, 0.0) ** 2
-            if w.chattering_limit > 0
-            else 0.0
-        )
     )
+
+
+def constraint_penalty(mean_chattering: Array, w: ObjectiveWeights) -> Array:
+    r"""$w_p \max(0, \overline{\mathrm{TV}/T} / \text{limit} - 1)^2$ of a batch's mean
+    chattering (0 without a limit)."""
+    if w.chattering_limit <= 0:
+        return jnp.zeros_like(mean_chattering)
+    return w.chattering_penalty * jnp.maximum(mean_chattering / w.chattering_limit - 1, 0) ** 2
 
 
 def aggregate(values: Array, how: str = "mean", level: float = 0.9, temperature=None) -> Array:
@@ -403,45 +262,107 @@ def aggregate(values: Array, how: str = "mean", level: float = 0.9, temperature=
     return kappa * (jax.nn.logsumexp(values / kappa) - jnp.log(values.shape[0]))
 
 
-def batch_metrics(loop, cases, config, settle=2.0, segment=200, checkpoint=True) -> CaseMetrics:
-    """`run_metrics` vmapped over a batch of cases (same design)."""
-    return jax.vmap(lambda c: run_metrics(loop, c, config, settle, segment, checkpoint))(cases)
+def batch_objective(values: Array, chattering: Array, w: ObjectiveWeights, how: str = "mean",
+                    level: float = 0.9) -> Array:  # fmt: skip
+    """A batch's objective: the aggregate of its per-case objectives plus the chattering
+    constraint on its mean chattering."""
+    return aggregate(values, how, level) + constraint_penalty(jnp.mean(chattering), w)
+
+
+def aggregate_weights(values: Array, how: str, level: float) -> Array:
+    """$\\partial\\, \\mathrm{aggregate} / \\partial J_i$ at per-case values `values` (the
+    weights of the cases' gradients)."""
+    finite = jnp.isfinite(values)
+    v = jnp.where(finite, values, jnp.max(jnp.where(finite, values, -jnp.inf)))
+    return jax.grad(lambda x: aggregate(x, how, level))(v)
+
+
+def batch_metrics(loop, cases, config, settle=2.0, segment=None, checkpoint=True,
+                  batch_loop=False) -> CaseMetrics:  # fmt: skip
+    """`run_metrics` vmapped over a batch of cases (with `batch_loop`, over a batch of designs
+    too: one per case)."""
+    fn = lambda lp, c: run_metrics(lp, c, config, settle, segment, checkpoint)  # noqa: E731
+    return jax.vmap(fn, in_axes=(0 if batch_loop else None, 0))(loop, cases)
+
+
+def _finite(values):
+    return jnp.where(jnp.isfinite(values), values, jnp.inf)
+
+
+def _n(cases: Case) -> int:
+    return jax.tree_util.tree_leaves(cases)[0].shape[0]
+
+
+def _tile(cases: Case, k: int) -> Case:
+    return jax.tree_util.tree_map(lambda a: jnp.concatenate([a] * k, axis=0), cases)
 
 
 class Tuner(eqx.Module):
-    """The tuning problem: base design, training batch, config, weights and aggregate."""
+    """The tuning problem: base design, config, objective weights and aggregate, and the
+    gradient path: the surrogate's `smoothing` width $c$ and `smoothing_mode`
+    (`LevantDifferentiator`), the mode (`"reverse"` or `"forward"`) and the rematerialised
+    `segment` length (None: every step rematerialised, one carry per step kept; see
+    `run_metrics`)."""
 
     base: ClosedLoop
     config: SimulationConfig = eqx.field(static=True)
     weights: ObjectiveWeights = eqx.field(static=True)
     how: str = eqx.field(static=True, default="mean")
     level: float = eqx.field(static=True, default=0.9)
-    smoothing: float = eqx.field(static=True, default=1e-2)
-    segment: int = eqx.field(static=True, default=200)
+    smoothing: float = eqx.field(static=True, default=100.0)
+    smoothing_mode: str = eqx.field(static=True, default="relative")
+    segment: int | None = eqx.field(static=True, default=None)
     mode: str = eqx.field(static=True, default="reverse")
 
     def __check_init__(self):
         check_choice("Tuner.how", self.how, AGGREGATES)
         check_choice("Tuner.mode", self.mode, GRADIENT_MODES)
+        check_choice("Tuner.smoothing_mode", self.smoothing_mode, SMOOTHING_MODES)
         check_range("Tuner.smoothing", self.smoothing, low=0.0)
 
+    def design(self, gains: TunableGains, smooth: bool) -> ClosedLoop:
+        """The closed loop of `gains`: the surrogate when `smooth`, else the exact loop."""
+        if smooth:
+            return gains.apply(self.base, self.smoothing, self.smoothing_mode)
+        return gains.apply(self.base)
+
+    def objectives(self, gains: TunableGains, cases: Case, smooth: bool = False,
+                   batched: bool = False) -> tuple[Array, CaseMetrics]:  # fmt: skip
+        """Per-case objectives $J_i$ and metrics; `batched`: one design per case (`gains`
+        with a leading batch axis)."""
+        reverse = smooth and self.mode == "reverse"
+        if batched:
+            loops = jax.vmap(lambda g: self.design(g, smooth))(gains)
+        else:
+            loops = self.design(gains, smooth)
+        m = batch_metrics(loops, cases, self.config, self.weights.settle, self.segment, reverse,
+                          batch_loop=batched)  # fmt: skip
+        return case_objective(m, self.weights), m
+
+    def batch(self, values: Array, chattering: Array) -> Array:
+        """A batch's objective from its per-case objectives and chattering."""
+        return batch_objective(values, chattering, self.weights, self.how, self.level)
+
     def loss(self, gains: TunableGains, cases: Case, smooth: bool = True) -> Array:
-        """The aggregated objective; the smoothed loop when `smooth`, else the exact one."""
-        loop = gains.apply(self.base, self.smoothing if smooth else 0.0)
-        checkpoint = smooth and self.mode == "reverse"
-        m = batch_metrics(loop, cases, self.config, self.weights.settle, self.segment, checkpoint)
-        return aggregate(case_objective(m, self.weights), self.how, self.level)
+        """The batch's objective; the surrogate loop when `smooth`, else the exact one."""
+        j, m = self.objectives(gains, cases, smooth)
+        return self.batch(j, m.chattering)
 
     def exact_loss(self, gains: TunableGains, cases: Case) -> Array:
-        """The objective on the exact loop, `inf` where it is not finite (a candidate's
-        score for validation and for the derivative-free search)."""
-        return _finite_loss(self.loss(gains, cases, smooth=False))
+        """The objective on the exact loop, `inf` where it is not finite."""
+        return _finite(self.loss(gains, cases, smooth=False))
+
+    def exact_objectives(self, gains: TunableGains, cases: Case,
+                         batched: bool = True) -> tuple[Array, Array]:  # fmt: skip
+        """Per-case exact objectives (`inf` where not finite) and chattering; `batched`: one
+        design per case."""
+        j, m = self.objectives(gains, cases, smooth=False, batched=batched)
+        return _finite(j), m.chattering
 
     def value_and_grad(self, params: TunableGains, frozen: TunableGains, cases: Case):
-        """The smoothed objective and its gradient with respect to the tuned leaves `params`
-        (`eqx.partition` of the gains): reverse mode through the checkpointed scan, or
-        forward mode (`jax.jacfwd` over the flattened tuned leaves: no tape at all, cheaper
-        to compile, one tangent per tuned gain)."""
+        """The surrogate's batch objective and its gradient with respect to the tuned leaves
+        `params` (`eqx.partition` of the gains): reverse mode through the checkpointed scan,
+        or forward mode (`jax.jacfwd` over the flattened tuned leaves)."""
 
         def f(p):
             return self.loss(eqx.combine(p, frozen), cases, smooth=True)
@@ -449,17 +370,240 @@ class Tuner(eqx.Module):
         if self.mode == "reverse":
             return eqx.filter_value_and_grad(f)(params)
         flat, unravel = jax.flatten_util.ravel_pytree(params)
-
-        def g(v):
-            val = f(unravel(v))
-            return val, val
-
-        jac, val = jax.jacfwd(g, has_aux=True)(flat)
+        jac, val = jax.jacfwd(lambda v: (f(unravel(v)),) * 2, has_aux=True)(flat)
         return val, unravel(jac)
 
+    def case_gradients(self, flat: Float[Array, " d"], unravel, frozen, cases: Case,
+                       weights: Float[Array, " N"]) -> dict:  # fmt: skip
+        r"""The surrogate's per-case objectives and chattering and their gradients in the flat
+        tuned coordinates: `values` $J_i$, `rows` the contributions $N w_i \nabla J_i$ to the
+        gradient of $\sum_i w_i J_i$, `chattering` $\mathrm{TV}_i/T$ and `chattering_rows`
+        their gradients (the rows' means are the batch gradients). Reverse mode over a
+        batched design (one forward pass, two cotangents), or forward mode ($d$ tangents)."""
+        n = weights.shape[0]
 
-def _finite_loss(loss):
-    return jnp.where(jnp.isfinite(loss), loss, jnp.inf)
+        def outputs(v_rows):
+            designs = jax.vmap(lambda v: eqx.combine(unravel(v), frozen))(v_rows)
+            j, m = self.objectives(designs, cases, smooth=True, batched=True)
+            return jnp.stack([jnp.sum(weights * j), jnp.mean(m.chattering)]), (j, m.chattering)
+
+        if self.mode == "reverse":
+            rows = jnp.broadcast_to(flat, (n, flat.shape[0]))
+            jac, (j, tv) = jax.jacrev(outputs, has_aux=True)(rows)  # (2, N, d)
+            return dict(values=j, rows=n * jac[0], chattering=tv, chattering_rows=n * jac[1])
+
+        def per_case(v):
+            j, m = self.objectives(eqx.combine(unravel(v), frozen), cases, smooth=True)
+            return (j, m.chattering), (j, m.chattering)
+
+        (jac_j, jac_c), (j, tv) = jax.jacfwd(per_case, has_aux=True)(flat)
+        return dict(values=j, rows=n * weights[:, None] * jac_j, chattering=tv,
+                    chattering_rows=jac_c)  # fmt: skip
+
+
+def blend(fo: Float[Array, "N d"], zo: Float[Array, "N d"]) -> tuple[Array, dict]:
+    r"""The $\alpha$-order blend of paired per-case FO and ZO contributions (module
+    docstring): returns $\hat g_\alpha$ and diagnostics (`alpha`, the norms of both estimates,
+    their cosine, the estimated squared FO bias and the variance of the difference)."""
+    n = fo.shape[0]
+    g1, g0 = jnp.mean(fo, 0), jnp.mean(zo, 0)
+    d = fo - zo
+    dbar = g1 - g0
+    var_d = jnp.sum(jnp.var(d, axis=0, ddof=1)) / n
+    cov = jnp.sum(jnp.mean((zo - g0) * (d - dbar), axis=0) * n / (n - 1)) / n
+    bias2 = jnp.maximum(jnp.sum(dbar**2) - var_d, 0.0)
+    alpha = jnp.clip(-cov / jnp.maximum(bias2 + var_d, 1e-300), 0.0, 1.0)
+    g = g0 + alpha * dbar
+    cos = jnp.sum(g1 * g0) / jnp.maximum(jnp.linalg.norm(g1) * jnp.linalg.norm(g0), 1e-300)
+    info = dict(alpha=alpha, norm_first=jnp.linalg.norm(g1), norm_zeroth=jnp.linalg.norm(g0),
+                cos_first_zeroth=cos, bias2=bias2, var_difference=var_d)  # fmt: skip
+    return g, info
+
+
+def zeroth_order_samples(tuner: Tuner, flat, unravel, frozen, cases: Case, key, sigma: float):
+    r"""Antithetic per-case perturbations of the design on the exact loop, one batched call of
+    $2N$ cases. Returns a dict: `u` $= (J_i^+ - J_i^-)/(2\sigma)$, `u_chattering` the same for
+    $\mathrm{TV}_i/T$, the directions `delta` $\delta_i$, `centre` $(J_i^+ + J_i^-)/2$ (the
+    per-case objective to $O(\sigma^2)$) and the mask `ok` of the cases whose differences
+    are finite (the others get $u_i = 0$)."""
+    n = _n(cases)
+    delta = jax.random.normal(key, (n, flat.shape[0]), flat.dtype)
+    rows = jnp.concatenate([flat + sigma * delta, flat - sigma * delta])
+    designs = jax.vmap(lambda v: eqx.combine(unravel(v), frozen))(rows)
+    j, tv = tuner.exact_objectives(designs, _tile(cases, 2))
+    ok = jnp.isfinite(j[:n]) & jnp.isfinite(j[n:]) & jnp.isfinite(tv[:n]) & jnp.isfinite(tv[n:])
+    u = jnp.where(ok, (j[:n] - j[n:]) / (2 * sigma), 0.0)
+    uc = jnp.where(ok, (tv[:n] - tv[n:]) / (2 * sigma), 0.0)
+    return dict(u=u, u_chattering=uc, delta=delta, ok=ok,
+                centre=jnp.where(ok, 0.5 * (j[:n] + j[n:]), jnp.inf))  # fmt: skip
+
+
+def estimate_gradient(tuner: Tuner, flat, unravel, frozen, cases: Case, key, *,
+                      estimator: str = "first", sigma: float = 0.05,
+                      weights: Array | None = None, clip: float = 1e3) -> dict:  # fmt: skip
+    r"""The gradients, in the flat tuned coordinates, of the aggregate of the per-case
+    objectives (`grad`, by `estimator`, `ESTIMATORS`) and of the batch's mean chattering
+    (`chattering_grad`, the surrogate's, or ZO for the pure ZO estimator), with the mean
+    chattering (`chattering`) and diagnostics. `weights` are the cases' aggregate weights
+    (default: those of the mean). The surrogate's per-case gradients are clipped to `clip`
+    times their median norm (`clip_rows`; `clipped` counts the clipped cases)."""
+    check_choice("estimator", estimator, ESTIMATORS)
+    n = _n(cases)
+    w = jnp.full(n, 1.0 / n) if weights is None else weights
+    out = {}
+    if estimator in ("blend", "first"):
+        fo = tuner.case_gradients(flat, unravel, frozen, cases, w)
+        rows, clipped = clip_rows(fo["rows"], clip)
+        c_rows, _ = clip_rows(fo["chattering_rows"], clip)
+        out.update(chattering=jnp.mean(fo["chattering"]), chattering_grad=jnp.mean(c_rows, 0),
+                   smooth_value=tuner.batch(fo["values"], fo["chattering"]),
+                   clipped=clipped)  # fmt: skip
+    if estimator in ("blend", "zeroth"):
+        z = zeroth_order_samples(tuner, flat, unravel, frozen, cases, key, sigma)
+        out["zeroth_failed"] = jnp.sum(~z["ok"])
+        zo = (n * w * z["u"])[:, None] * z["delta"]
+    if estimator == "first":
+        out.update(grad=jnp.mean(rows, 0), alpha=jnp.asarray(1.0))
+        out["norm_first"] = jnp.linalg.norm(out["grad"])
+    elif estimator == "zeroth":
+        out.update(grad=jnp.mean(zo, 0), alpha=jnp.asarray(0.0),
+                   chattering_grad=jnp.mean(z["u_chattering"][:, None] * z["delta"], 0),
+                   chattering=jnp.nan)  # fmt: skip
+        out["norm_zeroth"] = jnp.linalg.norm(out["grad"])
+    else:
+        # the ZO samples with the FO gradients as control variate (module docstring)
+        cv = rows + (n * w * z["u"] - jnp.sum(z["delta"] * rows, axis=1))[:, None] * z["delta"]
+        g, info = blend(rows, cv)
+        out.update(grad=g, **info)
+    return out
+
+
+def clip_rows(rows: Float[Array, "N d"], clip: float) -> tuple[Array, Array]:
+    r"""Per-case gradients with outliers tamed: non-finite rows are zeroed and rows longer
+    than `clip` times the median norm of the finite ones are scaled to that length. Returns
+    the rows and the number of rows clipped or zeroed.
+
+    The pathwise derivative of a case through a long, chattering horizon can grow
+    exponentially with it (a case whose sliding mode is lost, or whose sensitivities are
+    chaotic); one such case, $10^{70}$ times longer than the others, would set the direction
+    of the batch's mean alone. Clipping bounds any single case's share of the mean to
+    `clip`$/N$ of the typical case's, and leaves the batch gradient unchanged when no case is
+    an outlier. `clip = inf` turns it off."""
+    finite = jnp.all(jnp.isfinite(rows), axis=1)
+    rows = jnp.where(finite[:, None], rows, 0.0)
+    norms = jnp.linalg.norm(rows, axis=1)
+    med = jnp.nanmedian(jnp.where(finite, norms, jnp.nan))
+    limit = clip * jnp.where(jnp.isfinite(med), med, 0.0)
+    over = norms > limit
+    scale = jnp.where(over, limit / jnp.maximum(norms, 1e-300), 1.0)
+    return rows * scale[:, None], jnp.sum(over | ~finite)
+
+
+def projected_direction(grad, chattering_grad, chattering, w: ObjectiveWeights,
+                        margin: float = 0.02):  # fmt: skip
+    r"""The descent direction's gradient under the chattering constraint (module docstring):
+    within `margin` of the limit (or beyond it), the component of `grad` along the chattering
+    gradient $n$ is removed when descending `grad` would raise the chattering
+    ($\langle g, n\rangle < 0$), and the penalty's gradient is added beyond the limit. Without
+    a limit, or far below it, `grad` itself; a NaN `chattering` (unknown) counts as near."""
+    if w.chattering_limit <= 0:
+        return grad, jnp.asarray(False)
+    ratio = chattering / w.chattering_limit
+    near = ~(ratio < 1.0 - margin)
+    nrm = jnp.linalg.norm(chattering_grad)
+    n = chattering_grad / jnp.maximum(nrm, 1e-300)
+    along = jnp.dot(grad, n)
+    project = near & (along < 0) & (nrm > 0)
+    g = jnp.where(project, grad - along * n, grad)
+    penalty = 2 * w.chattering_penalty * jnp.maximum(ratio - 1, 0) / w.chattering_limit
+    return g + jnp.where(jnp.isfinite(penalty), penalty, 0.0) * chattering_grad, project
+
+
+# --------------------------------------------------------------------------------------
+# Optimisers
+# --------------------------------------------------------------------------------------
+class _Evaluator:
+    """Exact-loop evaluations of candidate designs (compiled once per batch shape) and the
+    bookkeeping shared by the three methods: the training and validation batches, the best
+    validated candidate, the wall clock and the history."""
+
+    def __init__(self, tuner, gains, mask, train, valid, callback):
+        self.t0 = time.perf_counter()
+        self.tuner = tuner
+        params, self.frozen = eqx.partition(gains, mask)
+        self.flat0, self.unravel = jax.flatten_util.ravel_pytree(params)
+        self.train, self.valid = train, valid
+        self.n_train = _n(train)
+        self.callback = callback
+        opts = backend_compiler_options()
+        self._exact = eqx.filter_jit(self._exact_fn, compiler_options=opts)
+        self._population = eqx.filter_jit(self._population_fn, compiler_options=opts)
+        self.history: list[dict] = []
+        self.sims = 0.0
+        self.best = None
+
+    def start(self) -> float:
+        """The starting design's exact training objective, validated and recorded (step 0)."""
+        value = self.exact(self.flat0)
+        self.validate(self.flat0, value)
+        self.record(step=0, train=value, valid=self.best[0])
+        return value
+
+    def gains(self, v) -> TunableGains:
+        return eqx.combine(self.unravel(jnp.asarray(v)), self.frozen)
+
+    def _exact_fn(self, v, cases):
+        return self.tuner.exact_loss(self.gains(v), cases)
+
+    def _population_fn(self, rows, cases):
+        p, n = rows.shape[0], _n(cases)
+        designs = jax.vmap(self.gains)(jnp.repeat(rows, n, axis=0))
+        j, tv = self.tuner.exact_objectives(designs, _tile(cases, p))
+        return _finite(jax.vmap(self.tuner.batch)(j.reshape(p, n), tv.reshape(p, n)))
+
+    def exact(self, v, valid=False) -> float:
+        cases = self.valid if valid else self.train
+        self.sims += _n(cases) / self.n_train
+        return float(self._exact(jnp.asarray(v), cases))
+
+    def population(self, rows) -> np.ndarray:
+        rows = np.asarray(rows, np.float64)
+        self.sims += rows.shape[0]
+        return np.asarray(self._population(jnp.asarray(rows), self.train))
+
+    def wall(self) -> float:
+        return time.perf_counter() - self.t0
+
+    def validate(self, v, train_value: float | None = None) -> float:
+        value = self.exact(v, valid=True)
+        if self.best is None or value < self.best[0]:
+            self.best = (value, np.asarray(v, np.float64).copy(), train_value)
+        return value
+
+    def record(self, **row) -> dict:
+        row = {"wall": self.wall(), "sims": self.sims, **row}
+        row = {k: (float(v) if isinstance(v, (jax.Array, np.generic)) else v)
+               for k, v in row.items()}  # fmt: skip
+        self.history.append(row)
+        if self.callback is not None:
+            self.callback(row)
+        return row
+
+    def result(self) -> TunableGains:
+        return self.gains(self.best[1])
+
+
+def _budget_left(ev: _Evaluator, budget_s, iterations, max_iterations) -> bool:
+    if max_iterations is not None and iterations >= max_iterations:
+        return False
+    return iterations == 0 or budget_s is None or ev.wall() < budget_s
+
+
+def _check_budget(budget_s, steps=None, name="steps"):
+    if steps is not None and steps < 1:
+        raise ValueError(f"{name} must be >= 1; got {steps}")
+    if budget_s is not None and not budget_s > 0:
+        raise ValueError(f"budget_s must be > 0 (seconds); got {budget_s}")
 
 
 def tune_gradient(
@@ -468,58 +612,150 @@ def tune_gradient(
     train: Case,
     valid: Case,
     *,
-    steps: int = 20,
-    learning_rate: float = 0.05,
+    budget_s: float | None = None,
+    steps: int | None = 20,
+    step_size: float = 0.5,
+    optimizer: optax.GradientTransformation | None = None,
+    estimator: str = "first",
+    sigma: float = 0.05,
+    clip: float = 1e3,
+    explode: float = 0.25,
+    max_backtracking: int = 3,
+    max_step_scale: float = 4.0,
+    margin: float = 0.02,
     mask: TunableGains | None = None,
-    eval_every: int = 2,
-    clip: float = 1.0,
+    eval_every: int = 1,
+    seed: int = 0,
     callback: Callable[[dict], None] | None = None,
 ) -> tuple[TunableGains, list[dict]]:
-    """Optax (clip, Adam, cosine schedule) on the smoothed objective; every `eval_every` steps
-    the exact objective on the training and validation batches is logged and the best
-    validated gains are kept. Returns `(best_gains, history)`."""
+    """Gradient tuning with exact-loop acceptance (module docstring). Each iteration: the
+    gradient by `estimator`, projected under the chattering constraint
+    (`projected_direction`); a step from `optimizer` (default: the direction normalised to
+    `step_size`, in the log-gain coordinates; any optax transformation, e.g. `optax.adam`);
+    its length by optax's backtracking line search on the exact training objective (up to
+    `max_step_scale` times the optimizer's step, halved up to `max_backtracking` times,
+    doubled after each step); the step kept only if that objective falls (after a rejected
+    step, a deterministic estimator's gradient is reused and the line search goes on from its
+    shortened step). Per-case gradients are clipped at `clip` times their median norm
+    (`clip_rows`). Where the pathwise derivative explodes (more than a fraction `explode` of
+    the cases clipped, or the gradient a thousand times longer than the first one) or two
+    line searches along one gradient have failed, that iteration's direction is the exact
+    loop's zeroth-order estimate instead (`estimator` "zeroth"; the row's `estimator`
+    records it). Runs until `steps`
+    iterations or `budget_s` seconds of wall time (compilation included; at least one
+    iteration), validating every `eval_every` accepted steps. Returns the best validated gains
+    and the history (one row per iteration, `train` the exact objective after it)."""
+    _check_budget(budget_s, steps)
+    check_choice("estimator", estimator, ESTIMATORS)
     mask = tune_mask() if mask is None else mask
-    schedule = optax.cosine_decay_schedule(learning_rate, max(steps, 1), alpha=0.1)
-    opt = optax.chain(optax.clip_by_global_norm(clip), optax.adam(schedule))
-    params, frozen = eqx.partition(gains, mask)
-    state = opt.init(params)
+    ev = _Evaluator(tuner, gains, mask, train, valid, callback)
+    opts = backend_compiler_options()
+    direction = optax.normalize_by_update_norm(-step_size) if optimizer is None else optimizer
+    opt = optax.chain(
+        direction,
+        optax.scale_by_backtracking_linesearch(
+            max_backtracking_steps=max_backtracking, decrease_factor=0.5, increase_factor=2.0,
+            max_learning_rate=max_step_scale,
+        ),
+    )  # fmt: skip
 
-    @eqx.filter_jit(compiler_options=backend_compiler_options())
-    def grad_step(params, state):
-        loss, g = tuner.value_and_grad(params, frozen, train)
-        g = jax.tree_util.tree_map(lambda a: jnp.where(jnp.isfinite(a), a, 0.0), g)
-        # optax mixes its int32 step count with floats: allow standard promotion there even
-        # when the user runs with jax_numpy_dtype_promotion="strict"
+    def value_fn(v, cases, inv):
+        return tuner.exact_loss(ev.gains(v), cases) * inv
+
+    @eqx.filter_jit(compiler_options=opts)
+    def estimate(v, key, w, cases, which):
+        est = estimate_gradient(tuner, v, ev.unravel, ev.frozen, cases, key,
+                                estimator=which, sigma=sigma, weights=w, clip=clip)  # fmt: skip
+        g, projected = projected_direction(est["grad"], est["chattering_grad"],
+                                           est["chattering"], tuner.weights, margin)  # fmt: skip
+        return g, projected, est
+
+    @eqx.filter_jit(compiler_options=opts)
+    def update(v, state, g, value, cases, inv):
+        # The optimiser sees the objective over its starting value (`inv` = 1 / J_0): its steps
+        # are then free of the objective's units, as the log-gain coordinates are. optax mixes
+        # its int32 counters with floats: standard promotion there even when the caller runs
+        # with jax_numpy_dtype_promotion="strict".
         with jax.numpy_dtype_promotion("standard"):
-            updates, state = opt.update(g, state, params)
-        return eqx.apply_updates(params, updates), state, loss
+            step, state = opt.update(g * inv, state, v, value=value * inv, grad=g * inv,
+                                     value_fn=value_fn, cases=cases, inv=inv)  # fmt: skip
+        ls = state[-1]
+        return v + step, state, ls.value / inv, ls.info.num_linesearch_steps, ls.learning_rate
 
-    exact = eqx.filter_jit(tuner.exact_loss, compiler_options=backend_compiler_options())
+    @eqx.filter_jit(compiler_options=opts)
+    def case_values(v, cases):
+        j, tv = tuner.exact_objectives(ev.gains(v), cases, batched=False)
+        return j, tuner.batch(j, tv)
 
-    history: list[dict] = []
-    t0 = time.perf_counter()
-    sims = 0
-    best = (float(exact(gains, valid)), gains)
-    sims += 1
-    history.append(dict(step=0, wall=time.perf_counter() - t0, sims=sims,
-                        train=float(exact(gains, train)), valid=best[0]))  # fmt: skip
-    sims += 1
-    for k in range(1, steps + 1):
-        params, state, loss = grad_step(params, state)
-        sims += 1
-        row = dict(step=k, wall=time.perf_counter() - t0, sims=sims, smooth_train=float(loss))
-        if k % eval_every == 0 or k == steps:
-            cand = eqx.combine(params, frozen)
-            row["train"] = float(exact(cand, train))
-            row["valid"] = float(exact(cand, valid))
-            sims += 2
-            row["sims"] = sims
-            if row["valid"] < best[0]:
-                best = (row["valid"], cand)
-        history.append(row)
-        if callback is not None:
-            callback(row)
-    return best[1], history
+    v = ev.flat0
+    with jax.numpy_dtype_promotion("standard"):
+        state = opt.init(v)
+    j_cases, value = case_values(v, train)
+    ev.sims += 1
+    value = float(value)
+    inv = jnp.asarray(1.0 / value if np.isfinite(value) and value > 0 else 1.0)
+    ev.validate(v, value)
+    ev.record(step=0, train=value, valid=ev.best[0], accepted=True)
+    key = jax.random.PRNGKey(seed)
+    accepted = 0
+    k = 0
+    last = None  # the gradient at the current design, when it can be reused
+    rejected = 0  # consecutive rejected steps
+    norm0 = None  # the first gradient's norm
+    w = aggregate_weights(j_cases, tuner.how, tuner.level)
+    while _budget_left(ev, budget_s, k, steps):
+        k += 1
+        key, sub = jax.random.split(key)
+        which = estimator
+        if last is None:
+            w = aggregate_weights(j_cases, tuner.how, tuner.level)
+            g, projected, est = estimate(v, sub, w, train, which)
+            # a batch simulation of the surrogate (FO) and two of the exact loop (ZO, 2N)
+            ev.sims += (estimator != "zeroth") + 2.0 * (estimator != "first")
+            if estimator != "zeroth":
+                norm = float(est["norm_first"] if "norm_first" in est else jnp.linalg.norm(g))
+                norm0 = norm if norm0 is None else norm0
+                if int(est["clipped"]) > explode * ev.n_train or not norm < 1e3 * norm0:
+                    which = "zeroth"  # the pathwise derivative exploded: the exact loop's ZO
+        elif rejected >= 2:
+            which = "zeroth"  # two line searches failed along this gradient: a new direction
+        else:
+            g, projected, est = last
+        if which == "zeroth" and estimator != "zeroth":
+            g, projected, est = estimate(v, sub, w, train, "zeroth")
+            ev.sims += 2.0
+        if not bool(jnp.all(jnp.isfinite(g))):
+            ev.record(step=k, train=value, accepted=False, note="non-finite gradient")
+            rejected, last = rejected + 1, None
+            continue
+        v_new, state, new_value, n_ls, lr = update(v, state, g, jnp.asarray(value), train, inv)
+        ev.sims += int(n_ls)
+        new_value = float(new_value)
+        ok = bool(jnp.all(jnp.isfinite(v_new))) and np.isfinite(new_value) and new_value < value
+        row = dict(step=k, estimator=which, alpha=est["alpha"], projected=bool(projected),
+                   linesearch_steps=int(n_ls), step_scale=lr, accepted=ok)  # fmt: skip
+        for name in ("smooth_value", "chattering", "norm_first", "norm_zeroth",
+                     "cos_first_zeroth"):  # fmt: skip
+            if name in est:
+                row[name] = est[name]
+        for name in ("clipped", "zeroth_failed"):
+            if name in est:
+                row[name] = int(est[name])
+        rejected = 0 if ok else rejected + 1
+        last = None if ok or which != "first" else (g, projected, est)
+        if ok:
+            v, value = v_new, new_value
+            accepted += 1
+            if tuner.how != "mean":  # the per-case values that weight the cases' gradients
+                j_cases = case_values(v, train)[0]
+                ev.sims += 1
+            if accepted % eval_every == 0:
+                row["valid"] = ev.validate(v, value)
+        row["train"] = value
+        ev.record(**row)
+    if accepted % eval_every != 0:
+        ev.validate(v, value)
+    return ev.result(), ev.history
 
 
 def tune_cma(
@@ -528,73 +764,107 @@ def tune_cma(
     train: Case,
     valid: Case,
     *,
-    budget: int = 40,
+    budget_s: float | None = None,
+    generations: int | None = None,
     sigma0: float = 0.3,
-    popsize: int = 6,
+    popsize: int | None = None,
     mask: TunableGains | None = None,
     seed: int = 0,
     callback: Callable[[dict], None] | None = None,
 ) -> tuple[TunableGains, list[dict]]:
     """Derivative-free baseline: CMA-ES (the `cma` package) on the exact objective of the
-    training batch over the same unconstrained coordinates, with `budget` closed-loop batch
-    simulations in all (validation evaluations included); keeps the best validated gains."""
-    import cma
-
+    training batch in the same unconstrained coordinates; each generation is one batched
+    simulation of every candidate on every training case. Runs for `budget_s` seconds of wall
+    time (at least one generation) or `generations`; the best training candidate is validated
+    whenever it improves, and the best validated gains are returned."""
+    _check_budget(budget_s, generations, "generations")
     mask = tune_mask() if mask is None else mask
-    params, frozen = eqx.partition(gains, mask)
-    flat, unravel = jax.flatten_util.ravel_pytree(params)
-
-    exact = eqx.filter_jit(tuner.exact_loss, compiler_options=backend_compiler_options())
-
-    def to_gains(v):
-        return eqx.combine(unravel(jnp.asarray(v)), frozen)
-
-    es = cma.CMAEvolutionStrategy(
-        np.asarray(flat), sigma0, {"popsize": popsize, "seed": seed + 1, "verbose": -9}
-    )
-    t0 = time.perf_counter()
-    sims = 1
-    best = (float(exact(gains, valid)), gains)
-    history = [dict(step=0, wall=time.perf_counter() - t0, sims=sims, valid=best[0])]
+    ev = _Evaluator(tuner, gains, mask, train, valid, callback)
+    d = ev.flat0.shape[0]
+    popsize = popsize or 4 + int(3 * math.log(d))
+    options = {"popsize": popsize, "seed": seed + 1, "verbose": -9}
+    es = cma.CMAEvolutionStrategy(np.asarray(ev.flat0), sigma0, options)
+    best_train = ev.start()
     gen = 0
-    while sims + popsize + 1 <= budget:
-        xs = es.ask()
-        fs = [float(exact(to_gains(x), train)) for x in xs]
-        sims += len(xs)
-        es.tell(xs, [f if np.isfinite(f) else 1e30 for f in fs])
+    while _budget_left(ev, budget_s, gen, generations):
         gen += 1
-        cand = to_gains(es.result.xbest)
-        v = float(exact(cand, valid))
-        sims += 1
-        if v < best[0]:
-            best = (v, cand)
-        row = dict(step=gen, wall=time.perf_counter() - t0, sims=sims, train=min(fs), valid=v)
-        history.append(row)
-        if callback is not None:
-            callback(row)
-    return best[1], history
+        xs = es.ask()
+        fs = ev.population(np.stack(xs))
+        es.tell(xs, [float(f) if np.isfinite(f) else 1e30 for f in fs])
+        i = int(np.argmin(fs))
+        row = dict(step=gen, train=float(fs[i]), failed_candidates=int(np.sum(~np.isfinite(fs))))
+        if fs[i] < best_train:
+            best_train = float(fs[i])
+            row["valid"] = ev.validate(xs[i], best_train)
+        ev.record(**row)
+    return ev.result(), ev.history
+
+
+def tune_random(
+    tuner: Tuner,
+    gains: TunableGains,
+    train: Case,
+    valid: Case,
+    *,
+    budget_s: float | None = None,
+    batches: int | None = None,
+    sigma: float = 0.3,
+    batch_size: int = 8,
+    mask: TunableGains | None = None,
+    seed: int = 0,
+    callback: Callable[[dict], None] | None = None,
+) -> tuple[TunableGains, list[dict]]:
+    """Random search: candidates drawn around the starting gains, $\\theta_0 + \\sigma Z$ in the
+    unconstrained coordinates, simulated `batch_size` at a time on the training batch; the
+    best is validated whenever it improves. Runs for `budget_s` seconds (at least one batch)
+    or `batches`."""
+    _check_budget(budget_s, batches, "batches")
+    mask = tune_mask() if mask is None else mask
+    ev = _Evaluator(tuner, gains, mask, train, valid, callback)
+    rng = np.random.default_rng(seed + 2)
+    best_train = ev.start()
+    b = 0
+    while _budget_left(ev, budget_s, b, batches):
+        b += 1
+        xs = np.asarray(ev.flat0)[None] + sigma * rng.standard_normal((batch_size, ev.flat0.size))
+        fs = ev.population(xs)
+        i = int(np.argmin(fs))
+        row = dict(step=b, train=float(fs[i]), failed_candidates=int(np.sum(~np.isfinite(fs))))
+        if fs[i] < best_train:
+            best_train = float(fs[i])
+            row["valid"] = ev.validate(xs[i], best_train)
+        ev.record(**row)
+    return ev.result(), ev.history
 
 
 # --------------------------------------------------------------------------------------
 # Studies: training, validation and held-out batches from a Monte Carlo study file
 # --------------------------------------------------------------------------------------
-TUNABLE = ("gamma", "alpha", "filter_time_constant", "position_poles", "yaw_poles")
 # key: (type, allowed choices or (low, low_inclusive), high)
 TUNING_KEYS = {
     "train_cases": (int, (1, True), None),
     "valid_cases": (int, (1, True), None),
     "test_cases": (int, (1, True), None),
     "test_seed_offset": (int, (1, True), None),
+    "budget_s": (float, (0.0, False), None),
     "steps": (int, (1, True), None),
-    "learning_rate": (float, (0.0, False), None),
+    "step_size": (float, (0.0, False), None),
+    "estimator": (str, ESTIMATORS, None),
+    "zeroth_order_sigma": (float, (0.0, False), None),
+    "gradient_clip": (float, (1.0, True), None),
     "eval_every": (int, (1, True), None),
     "smoothing": (float, (0.0, False), None),
+    "smoothing_mode": (str, SMOOTHING_MODES, None),
     "segment": (int, (1, True), None),
     "aggregate": (str, AGGREGATES, None),
     "level": (float, (0.0, True), 1.0),
     "mode": (str, GRADIENT_MODES, None),
+    "per_axis": (bool, None, None),
+    "methods": (list, METHODS, None),
     "cma_popsize": (int, (2, True), None),
     "cma_sigma": (float, (0.0, False), None),
+    "random_sigma": (float, (0.0, False), None),
+    "random_batch": (int, (1, True), None),
     "w_tracking": (float, (0.0, True), None),
     "w_estimation": (float, (0.0, True), None),
     "w_effort": (float, (0.0, True), None),
@@ -603,30 +873,30 @@ TUNING_KEYS = {
     "settle": (float, (0.0, True), None),
     "chattering_ratio": (float, (0.0, True), None),
     "chattering_penalty": (float, (0.0, True), None),
+    "front_ratios": (list, None, None),
     "tune": (list, TUNABLE, None),
 }
 TUNING_DEFAULTS = dict(
-    train_cases=16, valid_cases=16, test_cases=64, test_seed_offset=1000, steps=20,
-    learning_rate=0.1, eval_every=2, smoothing=1e-2, segment=200, aggregate="mean",
-    level=0.9, mode="forward", cma_popsize=6, cma_sigma=0.3, w_tracking=1.0,
-    w_estimation=0.0, w_effort=0.0, w_chattering=0.0, w_failure=10.0, settle=2.0,
-    chattering_ratio=1.2, chattering_penalty=1.0,
-    tune=["gamma", "alpha", "position_poles", "yaw_poles"],
+    train_cases=128, valid_cases=64, test_cases=256, test_seed_offset=1000, budget_s=300.0,
+    steps=None, step_size=0.5, estimator="first", zeroth_order_sigma=0.05, gradient_clip=1e3,
+    eval_every=1, smoothing=100.0, smoothing_mode="relative", segment=None, aggregate="mean",
+    level=0.9, mode="reverse", per_axis=False, methods=list(METHODS), cma_popsize=None,
+    cma_sigma=0.3, random_sigma=0.3, random_batch=8, w_tracking=1.0, w_estimation=0.0, w_effort=0.0,
+    w_chattering=0.0, w_failure=10.0, settle=2.0, chattering_ratio=1.2, chattering_penalty=1.0,
+    front_ratios=[1.0, 1.2, 1.5, 2.0], tune=["gamma", "alpha", "position_poles", "yaw_poles"],
 )  # fmt: skip
 
 
 def parse_tuning(text: str):
     """Split a tuning file into its `[tuning]` table (validated, defaults filled in) and the
     Monte Carlo study (the rest, parsed and validated by `parse_study`)."""
-    import tomllib
-
-    from ._study import parse_study
-
     try:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ValueError(f"tuning file is not valid TOML: {exc}") from exc
-    table = doc.pop("tuning", {})
+    table = doc.pop("tuning", None)
+    if table is None:
+        raise ValueError("the tuning file has no [tuning] table (see sweeps/tuning.toml)")
     if not isinstance(table, dict):
         raise ValueError("[tuning] must be a table")
     opts = dict(TUNING_DEFAULTS)
@@ -636,13 +906,18 @@ def parse_tuning(text: str):
         typ, lo, hi = TUNING_KEYS[key]
         if typ is float and isinstance(value, int) and not isinstance(value, bool):
             value = float(value)
-        if not isinstance(value, typ) or isinstance(value, bool):
+        if not isinstance(value, typ) or (typ is not bool and isinstance(value, bool)):
             raise ValueError(f"tuning.{key}: must be {typ.__name__}; got {value!r}")
-        if typ in (str, list):
+        if key == "front_ratios":
+            if not value or not all(isinstance(r, (int, float)) and r > 0 for r in value):
+                raise ValueError(
+                    f"tuning.front_ratios: must be a list of numbers > 0; got {value!r}"
+                )
+        elif typ in (str, list):
             items = value if typ is list else [value]
             if not items or any(v not in lo for v in items):
                 raise ValueError(f"tuning.{key}: must be among {list(lo)}; got {value!r}")
-        else:
+        elif typ is not bool:
             check_range(f"tuning.{key}", value, low=lo[0], low_inclusive=lo[1], high=hi)
         opts[key] = value
     return opts, parse_study(_dump_toml(doc))
@@ -685,38 +960,62 @@ def _is_table(d: dict) -> bool:
     return "dist" not in d and "grid" not in d and "value" not in d
 
 
+def split_indices(study, n: int, offset: int = 0) -> np.ndarray:
+    """`n` case indices spread evenly over the study's grid points (both readings of a
+    reading grid, say): cases `offset .. offset + n/P - 1` of each of the `P` points."""
+    p = study.n_points
+    if n % p:
+        raise ValueError(f"{n} cases cannot be split evenly over the study's {p} grid points")
+    per = n // p
+    if offset + per > study.cases:
+        raise ValueError(f"study.cases must be >= {offset + per} (cases per grid point needed)")
+    return np.concatenate([q * study.cases + offset + np.arange(per) for q in range(p)])
+
+
 def study_batch(study, indices) -> tuple[ClosedLoop, Case, SimulationConfig]:
     """The design, the stacked cases and the config of the cases `indices` of a Monte Carlo
-    `study` (its first compiled group). The design must be the same for every case."""
-    from ._montecarlo import build_case, group_config, sample_inputs
-
-    if len(study.groups()) != 1:
-        raise ValueError("tuning needs a study with one compiled group (no grid over static keys)")
-    statics = study.groups()[0]
-    inputs = sample_inputs(study, indices)
-    feed = {k: jnp.asarray(v) for k, v in inputs.items() if k != "grid_point"}
-    loops, cases = jax.vmap(lambda s_: build_case(study.terms, statics, s_))(feed)
-    arrays, static = eqx.partition(loops, eqx.is_array)
-    for leaf in jax.tree_util.tree_leaves(arrays):
+    `study`. Cases of several compiled groups are joined when the groups differ only in what
+    a case holds as data (the sinusoid reading); the design and the simulation settings must
+    be the same for every case."""
+    idx = np.asarray(indices, dtype=np.int64)
+    groups = idx // study.cases_per_group
+    loops, cases, config = [], [], None
+    for g in np.unique(groups):
+        statics = study.groups()[int(g)]
+        inputs = sample_inputs(study, idx[groups == g])
+        feed = {k: jnp.asarray(v) for k, v in inputs.items() if k != "grid_point"}
+        lp, cs = jax.vmap(lambda s_, st=statics: build_case(study.terms, st, s_))(feed)
+        cfg = group_config(statics)
+        cfg = SimulationConfig(dt=cfg.dt, duration=cfg.duration, log_every=1,
+                               substeps=cfg.substeps)  # fmt: skip
+        if config is not None and cfg != config:
+            raise ValueError("tuning: the study's groups differ in their simulation settings")
+        config = cfg
+        loops.append(lp)
+        cases.append(cs)
+    static = eqx.partition(loops[0], eqx.is_array)[1]
+    for lp in loops[1:]:
+        if eqx.partition(lp, eqx.is_array)[1] != static:
+            raise ValueError("tuning: the study's groups differ in the loop's options; tune "
+                             "one design (fix loop.* and metrics.*)")  # fmt: skip
+    arrays = [eqx.partition(lp, eqx.is_array)[0] for lp in loops]
+    joined = jax.tree_util.tree_map(lambda *a: jnp.concatenate(a), *arrays)
+    for leaf in jax.tree_util.tree_leaves(joined):
         if not np.allclose(np.asarray(leaf), np.asarray(leaf)[:1]):
             raise ValueError("tuning: the study varies the design (nominal, gains or loop "
                              "options) between cases; keep them fixed")  # fmt: skip
-    loop = eqx.combine(jax.tree_util.tree_map(lambda a: a[0], arrays), static)
-    cfg = group_config(statics)
-    config = SimulationConfig(dt=cfg.dt, duration=cfg.duration, log_every=1,
-                              substeps=cfg.substeps)  # fmt: skip
-    return loop, cases, config
+    loop = eqx.combine(jax.tree_util.tree_map(lambda a: a[0], joined), static)
+    case = jax.tree_util.tree_map(lambda *a: jnp.concatenate(a), *cases)
+    return loop, case, config
 
 
-def _with_seed(study, seed):
-    import dataclasses as dc
-
-    return dc.replace(study, seed=seed)
-
-
-def held_out_table(rows: dict[str, CaseMetrics]) -> tuple[list[dict], str]:
+def held_out_table(
+    rows: dict[str, CaseMetrics], reference: str = "paper"
+) -> tuple[list[dict], str]:
     """p50/p95 of RMS tracking error, peak error, RMS estimation error, chattering, and the
-    failure rate, per design; as rows and as a Markdown table."""
+    failure rate, per design, with the ratios to the `reference` design (p95 RMS error: how
+    many times better; chattering: mean total variation over the reference's); as rows and
+    as a Markdown table."""
     out = []
     for name, m in rows.items():
         rms = np.sqrt(np.asarray(m.mse_tracking))
@@ -730,55 +1029,110 @@ def held_out_table(rows: dict[str, CaseMetrics]) -> tuple[list[dict], str]:
             peak_p50=float(np.percentile(peak, 50)), peak_p95=float(np.percentile(peak, 95)),
             est_p50=float(np.percentile(est, 50)), est_p95=float(np.percentile(est, 95)),
             tv_p50=float(np.percentile(tv, 50)), tv_p95=float(np.percentile(tv, 95)),
-            failure_rate=float(np.mean(fail)), n=int(fail.size),
+            tv_mean=float(np.mean(tv)), failure_rate=float(np.mean(fail)), n=int(fail.size),
         ))  # fmt: skip
-    head = ("| design | RMS err p50 [m] | RMS err p95 [m] | peak p50 [m] | peak p95 [m] | "
-            "est. err p50 | est. err p95 | TV(F) p50 [N/s] | TV(F) p95 [N/s] | failures |")
+    ref = next((r for r in out if r["design"] == reference), out[0])
+    for r in out:
+        r["rms_p95_gain"] = ref["rms_p95"] / r["rms_p95"]
+        r["chattering_ratio"] = r["tv_mean"] / ref["tv_mean"]
+    head = ("| design | RMS err p50 [m] | RMS err p95 [m] | p95 gain | peak p95 [m] | "
+            "est. err p95 | TV(F) p50 [N/s] | TV(F) p95 [N/s] | TV / paper | failures |")
     md = [head, "|" + "---|" * 10]
     for r in out:
         md.append(
-            f"| {r['design']} | {r['rms_p50']:.3e} | {r['rms_p95']:.3e} | {r['peak_p50']:.3e} | "
-            f"{r['peak_p95']:.3e} | {r['est_p50']:.3e} | {r['est_p95']:.3e} | "
-            f"{r['tv_p50']:.1f} | {r['tv_p95']:.1f} | {r['failure_rate']:.3f} (n={r['n']}) |"
+            f"| {r['design']} | {r['rms_p50']:.3e} | {r['rms_p95']:.3e} | "
+            f"{r['rms_p95_gain']:.2f}x | {r['peak_p95']:.3e} | {r['est_p95']:.3e} | "
+            f"{r['tv_p50']:.1f} | {r['tv_p95']:.1f} | {r['chattering_ratio']:.3f} | "
+            f"{r['failure_rate']:.3f} (n={r['n']}) |"
         )
     return out, "\n".join(md)
 
 
-def run_tuning(path: str | Path, out: str | Path, *, steps: int | None = None,
-               progress: bool = True) -> dict:  # fmt: skip
-    """The whole tuning study of a file: gradient tuning and the CMA-ES baseline at the same
-    simulation budget from the paper's gains, then a held-out exact-loop comparison of the
-    paper, gradient-tuned and derivative-free gains on cases drawn with another seed.
-    Writes gains JSON, the histories, convergence plots and the comparison table to `out`."""
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    text = Path(path).read_text()
+@dataclasses.dataclass
+class TuningProblem:
+    """A tuning file made concrete: options, the base design, the training, validation and
+    held-out batches, the config, the objective weights and the starting gains."""
+
+    opts: dict
+    study: object
+    base: ClosedLoop
+    train: Case
+    valid: Case
+    test: Case
+    config: SimulationConfig
+    weights: ObjectiveWeights
+    start: TunableGains
+    mask: TunableGains
+    paper_chattering: float
+
+    def tuner(self, weights: ObjectiveWeights | None = None) -> Tuner:
+        o = self.opts
+        return Tuner(base=self.base, config=self.config, weights=weights or self.weights,
+                     how=o["aggregate"], level=o["level"], smoothing=o["smoothing"],
+                     smoothing_mode=o["smoothing_mode"], segment=o["segment"],
+                     mode=o["mode"])  # fmt: skip
+
+    def with_ratio(self, ratio: float) -> ObjectiveWeights:
+        """The weights with the chattering limit at `ratio` times the paper's."""
+        return dataclasses.replace(self.weights, chattering_limit=ratio * self.paper_chattering)
+
+
+def tuning_problem(path: str | Path, **overrides) -> TuningProblem:
+    """Read a tuning file (options overridden by keyword, None leaving one as it is) and build
+    its batches: training and validation cases from the study's seed, held-out cases from
+    another seed, spread evenly over the study's grid points."""
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ValueError(f"cannot read the tuning file {path}: {exc.strerror or exc}") from None
+    except UnicodeDecodeError:
+        raise ValueError(f"the tuning file {path} is not UTF-8 text") from None
     opts, study = parse_tuning(text)
-    if steps is not None:
-        opts["steps"] = steps
+    for k, v in overrides.items():
+        if v is not None:
+            opts[k] = v
     n_tr, n_va, n_te = opts["train_cases"], opts["valid_cases"], opts["test_cases"]
-    if n_tr + n_va > study.n_cases:
-        raise ValueError(f"study.cases must be >= train_cases + valid_cases = {n_tr + n_va}")
-    base, train, config = study_batch(study, np.arange(n_tr))
-    _, valid, _ = study_batch(study, np.arange(n_tr, n_tr + n_va))
-    test_study = _with_seed(study, study.seed + opts["test_seed_offset"])
-    _, test, _ = study_batch(test_study, np.arange(min(n_te, test_study.n_cases)))
-    paper = TunableGains.paper()
-    limit = 0.0
-    if opts["chattering_ratio"] > 0:
-        # the soft constraint: at most `chattering_ratio` times the paper gains' chattering
-        metrics = eqx.filter_jit(batch_metrics, compiler_options=backend_compiler_options())
-        ref = metrics(paper.apply(base), train, config, opts["settle"], opts["segment"], False)
-        limit = opts["chattering_ratio"] * float(np.mean(np.asarray(ref.chattering)))
+    base, train, config = study_batch(study, split_indices(study, n_tr))
+    _, valid, _ = study_batch(study, split_indices(study, n_va, offset=n_tr // study.n_points))
+    per_point = -(-n_te // study.n_points)
+    test_study = dataclasses.replace(study, seed=study.seed + opts["test_seed_offset"],
+                                     cases=max(study.cases, per_point))  # fmt: skip
+    _, test, _ = study_batch(test_study, split_indices(test_study, n_te))
+    if opts["settle"] >= config.duration:
+        raise ValueError(f"tuning.settle ({opts['settle']:g} s) must be below the duration "
+                         f"({config.duration:g} s)")  # fmt: skip
+    start = TunableGains.paper()
+    if opts["per_axis"]:
+        start = start.per_axis()
+    mask = tune_mask(**{k: (k in opts["tune"]) for k in TUNABLE})
     weights = ObjectiveWeights(
         tracking=opts["w_tracking"], estimation=opts["w_estimation"], effort=opts["w_effort"],
         chattering=opts["w_chattering"], failure=opts["w_failure"], settle=opts["settle"],
-        chattering_limit=limit, chattering_penalty=opts["chattering_penalty"],
+        chattering_penalty=opts["chattering_penalty"],
     )  # fmt: skip
-    tuner = Tuner(base=base, config=config, weights=weights, how=opts["aggregate"],
-                  level=opts["level"], smoothing=opts["smoothing"], segment=opts["segment"],
-                  mode=opts["mode"])  # fmt: skip
-    mask = tune_mask(**{k: (k in opts["tune"]) for k in TUNABLE})
+    metrics = eqx.filter_jit(batch_metrics, compiler_options=backend_compiler_options())
+    ref = metrics(TunableGains.paper().apply(base), train, config, opts["settle"], None, False)
+    if bool(np.any(np.asarray(ref.failed))):
+        raise ValueError(
+            "the paper's gains fail on some training cases: the study is outside the design's "
+            "reach (reduce the disturbances or initial errors)"
+        )
+    paper_tv = float(np.mean(np.asarray(ref.chattering)))
+    limit = opts["chattering_ratio"] * paper_tv if opts["chattering_ratio"] > 0 else 0.0
+    weights = dataclasses.replace(weights, chattering_limit=limit)
+    return TuningProblem(opts=opts, study=study, base=base, train=train, valid=valid, test=test,
+                         config=config, weights=weights, start=start, mask=mask,
+                         paper_chattering=paper_tv)  # fmt: skip
+
+
+def run_methods(problem: TuningProblem, *, weights: ObjectiveWeights | None = None,
+                progress: bool = True) -> dict:  # fmt: skip
+    """Tune by every method of the problem's options, each for the same wall-time budget,
+    and compare them with the paper's gains on the held-out cases (exact loop)."""
+    o = problem.opts
+    tuner = problem.tuner(weights)
+    common = dict(mask=problem.mask, seed=int(problem.study.seed), budget_s=o["budget_s"])
+    runs = {}
 
     def say(tag):
         def cb(row):
@@ -789,56 +1143,157 @@ def run_tuning(path: str | Path, out: str | Path, *, steps: int | None = None,
 
         return cb
 
-    t0 = time.perf_counter()
-    grad_gains, grad_hist = tune_gradient(
-        tuner, paper, train, valid, steps=opts["steps"], learning_rate=opts["learning_rate"],
-        mask=mask, eval_every=opts["eval_every"], callback=say("gradient"),
-    )  # fmt: skip
-    t_grad = time.perf_counter() - t0
-    budget = grad_hist[-1]["sims"]
-    t0 = time.perf_counter()
-    cma_gains, cma_hist = tune_cma(
-        tuner, paper, train, valid, budget=budget, sigma0=opts["cma_sigma"],
-        popsize=opts["cma_popsize"], mask=mask, seed=study.seed, callback=say("cma"),
-    )  # fmt: skip
-    t_cma = time.perf_counter() - t0
-    save_gains(paper, out / "gains_paper.json")
-    save_gains(grad_gains, out / "gains_gradient.json")
-    save_gains(cma_gains, out / "gains_cma.json")
+    for method in o["methods"]:
+        t0 = time.perf_counter()
+        if method == "gradient":
+            g, hist = tune_gradient(
+                tuner, problem.start, problem.train, problem.valid, steps=o["steps"],
+                step_size=o["step_size"], estimator=o["estimator"],
+                sigma=o["zeroth_order_sigma"], clip=o["gradient_clip"],
+                eval_every=o["eval_every"], callback=say(method), **common,
+            )  # fmt: skip
+        elif method == "cma":
+            g, hist = tune_cma(
+                tuner, problem.start, problem.train, problem.valid, sigma0=o["cma_sigma"],
+                popsize=o["cma_popsize"], callback=say(method), **common,
+            )  # fmt: skip
+        else:
+            g, hist = tune_random(
+                tuner, problem.start, problem.train, problem.valid, sigma=o["random_sigma"],
+                batch_size=o["random_batch"], callback=say(method), **common,
+            )  # fmt: skip
+        runs[method] = dict(gains=g, history=hist, wall_s=time.perf_counter() - t0)
 
     @eqx.filter_jit(compiler_options=backend_compiler_options())
-    def evaluate(g):
-        return batch_metrics(g.apply(base), test, config, weights.settle, opts["segment"], False)
+    def evaluate(g, base, cases):
+        return batch_metrics(g.apply(base), cases, problem.config, o["settle"], None, False)
 
-    rows = {"paper": evaluate(paper), "gradient": evaluate(grad_gains), "cma": evaluate(cma_gains)}
-    table_rows, md = held_out_table(rows)
-    summary = dict(
-        options=opts, chattering_limit=limit, budget_sims=budget, wall_gradient_s=t_grad,
-        wall_cma_s=t_cma,
-        history_gradient=grad_hist, history_cma=cma_hist, held_out=table_rows,
-        gains={"paper": paper.to_dict(), "gradient": grad_gains.to_dict(),
-               "cma": cma_gains.to_dict()},
-    )  # fmt: skip
+    designs = {"paper": TunableGains.paper(), **{m: r["gains"] for m, r in runs.items()}}
+    metrics = {name: evaluate(g, problem.base, problem.test) for name, g in designs.items()}
+    rows, md = held_out_table(metrics)
+    w = weights or problem.weights
+    limit_ratio = w.chattering_limit / problem.paper_chattering if w.chattering_limit else None
+    for r in rows:
+        r["meets_chattering_limit"] = bool(
+            limit_ratio is None or r["chattering_ratio"] <= limit_ratio * (1 + 1e-9)
+        )
+    return dict(runs=runs, held_out=rows, table=md, designs=designs,
+                chattering_limit_ratio=limit_ratio)  # fmt: skip
+
+
+def run_tuning(path: str | Path, out: str | Path, *, progress: bool = True, **overrides) -> dict:
+    """The whole tuning study of a file: every method of `tuning.methods` (gradient, CMA-ES,
+    random search) from the paper's gains for the same wall-time budget, then a held-out
+    exact-loop comparison with the paper's gains on cases drawn with another seed. Writes the
+    gains files, `tuning.json` (options, histories, held-out rows), `comparison.md` and the
+    convergence plots (against wall time and simulations) to `out`."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    problem = tuning_problem(path, **overrides)
+    setup_s = time.perf_counter() - t0
+    result = run_methods(problem, progress=progress)
+    for name, g in result["designs"].items():
+        save_gains(g, out / f"gains_{name}.json")
+    summary = _summary(problem, result, setup_s, time.perf_counter() - t0)
     (out / "tuning.json").write_text(json.dumps(summary, indent=1))
-    (out / "comparison.md").write_text(md + "\n")
-    _plot_convergence(grad_hist, cma_hist, out / "convergence")
+    (out / "comparison.md").write_text(result["table"] + "\n")
+    plot_convergence({m: r["history"] for m, r in result["runs"].items()}, out / "convergence")
     if progress:
-        print(md)
+        print(result["table"])
     return summary
 
 
-def _plot_convergence(grad_hist, cma_hist, stem):
+def _summary(problem, result, setup_s, total_s) -> dict:
+    n_tuned = jax.flatten_util.ravel_pytree(eqx.partition(problem.start, problem.mask)[0])[0]
+    return dict(
+        options=dict(problem.opts), n_tuned=int(n_tuned.size),
+        paper_chattering=problem.paper_chattering,
+        chattering_limit_ratio=result["chattering_limit_ratio"], setup_s=setup_s,
+        total_s=total_s, wall_s={m: r["wall_s"] for m, r in result["runs"].items()},
+        histories={m: r["history"] for m, r in result["runs"].items()},
+        held_out=result["held_out"],
+        gains={name: g.to_dict() for name, g in result["designs"].items()},
+    )  # fmt: skip
+
+
+def run_front(path: str | Path, out: str | Path, *, ratios=None, progress: bool = True,
+              **overrides) -> dict:  # fmt: skip
+    """The trade-off front: the tuning study at several chattering budgets (`ratios` times
+    the paper's, default `tuning.front_ratios`), each in `out/ratio_R/`; plots held-out p95
+    RMS tracking error against the chattering for the paper's gains and every method."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    problem = tuning_problem(path, **overrides)
+    ratios = list(ratios or problem.opts["front_ratios"])
+    points = []
+    for r in ratios:
+        sub = out / f"ratio_{r:g}"
+        sub.mkdir(parents=True, exist_ok=True)
+        if progress:
+            print(f"chattering budget {r:g}x the paper's", flush=True)
+        t0 = time.perf_counter()
+        result = run_methods(problem, weights=problem.with_ratio(r), progress=progress)
+        for name, g in result["designs"].items():
+            save_gains(g, sub / f"gains_{name}.json")
+        (sub / "comparison.md").write_text(result["table"] + "\n")
+        summary = _summary(problem, result, 0.0, time.perf_counter() - t0)
+        (sub / "tuning.json").write_text(json.dumps(summary, indent=1))
+        plot_convergence({m: x["history"] for m, x in result["runs"].items()}, sub / "convergence")
+        points.append(dict(ratio=r, held_out=result["held_out"]))
+    (out / "front.json").write_text(json.dumps(points, indent=1))
+    plot_front(points, out / "front")
+    return dict(points=points)
+
+
+def plot_convergence(histories: dict[str, list[dict]], stem) -> list[str]:
+    """Exact training objective (best so far) and validation objective of each method,
+    against wall time and against closed-loop batch simulations."""
     from ._plots import plt, save_figure
 
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.5), constrained_layout=True)
-    for hist, name in ((grad_hist, "gradient (Adam)"), (cma_hist, "CMA-ES")):
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8), constrained_layout=True)
+    for name, hist in histories.items():
+        train = np.minimum.accumulate([r["train"] for r in hist])
+        for ax, xkey in ((axes[0], "wall"), (axes[1], "sims")):
+            ax.plot([r[xkey] for r in hist], train, marker=".", label=name)
         rows = [r for r in hist if "valid" in r]
-        for ax, xkey, xlabel in ((axes[0], "sims", "closed-loop batch simulations"),
-                                 (axes[1], "wall", "wall time [s]")):  # fmt: skip
-            ax.plot([r[xkey] for r in rows], [r["valid"] for r in rows], marker="o", label=name)
-            ax.set_xlabel(xlabel)
-            ax.set_yscale("log")
-    axes[0].set_ylabel("validation objective (exact loop)")
+        axes[2].plot([r["wall"] for r in rows], np.minimum.accumulate([r["valid"] for r in rows]),
+                     marker="o", label=name)  # fmt: skip
+    axes[0].set_xlabel("wall time [s]")
+    axes[1].set_xlabel("closed-loop batch simulations (training batch equivalents)")
+    axes[2].set_xlabel("wall time [s]")
+    axes[0].set_ylabel("exact training objective (best so far)")
+    axes[2].set_ylabel("exact validation objective (best so far)")
+    for ax in axes:
+        ax.set_yscale("log")
+        ax.grid(True, alpha=0.3)
     axes[0].legend()
-    fig.suptitle("gain tuning: convergence")
-    save_figure(fig, str(stem))
+    fig.suptitle("gain tuning: convergence at equal wall time")
+    return save_figure(fig, str(stem))
+
+
+def plot_front(points: list[dict], stem) -> list[str]:
+    """Held-out p95 RMS tracking error against the mean chattering (over the paper's), per
+    method, one point per chattering budget."""
+    from ._plots import plt, save_figure
+
+    fig, ax = plt.subplots(figsize=(6, 4.2), constrained_layout=True)
+    names = [r["design"] for r in points[0]["held_out"]]
+    for name in names:
+        rows = [next(r for r in p["held_out"] if r["design"] == name) for p in points]
+        xs = [r["chattering_ratio"] for r in rows]
+        ys = [r["rms_p95"] for r in rows]
+        if name == "paper":
+            ax.plot(xs[:1], ys[:1], "k*", markersize=12, label="paper")
+            continue
+        ax.plot(xs, ys, marker="o", label=name)
+        for p, x, y in zip(points, xs, ys, strict=True):
+            ax.annotate(f"{p['ratio']:g}", (x, y), textcoords="offset points", xytext=(4, 4),
+                        fontsize=7)  # fmt: skip
+    ax.set_xlabel("held-out mean rotor-force total variation / paper's")
+    ax.set_ylabel("held-out p95 RMS tracking error [m]")
+    ax.set_yscale("log")
+    ax.grid(True, alpha=0.3)
+    ax.legend()
+    ax.set_title("trade-off front (labels: chattering budget)")
+    return save_figure(fig, str(stem))

@@ -260,7 +260,7 @@ def gains_note(gains: dict | None) -> str:
     if gains is None:
         return ("Gains: the paper's (gamma = (3, 2.5, 1.5, 1.5), alpha = (1.1, 1.1), "
                 "closed-loop poles at -5).")  # fmt: skip
-    from hosmjax._tuning import describe_gains
+    from hosmjax import describe_gains
 
     return (
         f"**Tuned gains, not the paper's**: every loop (and the finite-difference baseline's "

@@ -117,8 +117,8 @@ def _batch(loop, cases, config, label, extra_attrs, log, variables=None):
 
 def gains_attrs(gains, source: str | None = None) -> dict:
     """The dataset attributes naming `gains` (anything `simulate_all` takes; {} for None)
-    and where they came from (`source`, default: as `hosmjax._tuning.resolve_gains` says)."""
-    from hosmjax._tuning import gains_record
+    and where they came from (`source`, default: as `hosmjax.resolve_gains` says)."""
+    from hosmjax import gains_record
 
     record = gains_record(gains, source)
     if record is None:
@@ -139,7 +139,7 @@ def simulate_all(settings: Settings, log=print, *, gains=None) -> dict:
 
     `gains`: None (the paper's) or tuned gains (a gains file's path, a `TunableGains` or its
     dict), applied to every loop."""
-    from hosmjax._tuning import resolve_gains
+    from hosmjax import resolve_gains
 
     tuned, source = resolve_gains(gains)
     extra = gains_attrs(tuned, source)

@@ -195,10 +195,11 @@ def test_study_with_gains_file_runs_with_those_gains(tuned_run, reference, study
     _, ref = reference
     gains = hj.load_gains(path)
     # the record: the file's gains in the attributes, in OUT/gains.json (a gains file)
-    assert json.loads(ds.attrs["gains"]) == gains.to_dict()
+    # (equal to the last bits: the record is re-exported through the gains' log coordinates)
+    assert hj.same_gains(json.loads(ds.attrs["gains"]), gains.to_dict())
     assert ds.attrs["gains_source"] == str(path)
-    assert hj.load_gains(out / "gains.json").to_dict() == gains.to_dict()
-    assert json.loads(hj.read_traces(out).attrs["gains"]) == gains.to_dict()
+    assert hj.same_gains(hj.load_gains(out / "gains.json").to_dict(), gains.to_dict())
+    assert hj.same_gains(json.loads(hj.read_traces(out).attrs["gains"]), gains.to_dict())
     assert "gains: tuned, from " + str(path) in summary_table(ds)
     # the study quantities the gains replace are not reported as inputs
     for name in ("controller.position_pole", "controller.yaw_pole", "loop.filter_time_constant"):

@@ -21,15 +21,52 @@ def test_observer_defaults_are_the_papers():
     obs = hj.HOSMObserver()
     np.testing.assert_array_equal(obs.gamma, [3.0, 2.5, 1.5, 1.5])
     np.testing.assert_array_equal(obs.alpha, [1.1, 1.1])
-    pos, yaw = obs.differentiators()
-    np.testing.assert_array_equal(pos.gains, [3.0, 2.5, 1.5, 1.1])
+    *pos, yaw = obs.differentiators()
+    assert len(pos) == 3
+    for p in pos:  # the paper's gains are shared by the three position axes
+        np.testing.assert_array_equal(p.gains, [3.0, 2.5, 1.5, 1.1])
+        assert p.order == 3
     np.testing.assert_array_equal(yaw.gains, [1.5, 1.1])
-    assert pos.order == 3 and yaw.order == 1
+    assert yaw.order == 1
+    np.testing.assert_array_equal(obs.filter_time_constant, [0.05] * 4)
+
+
+def test_per_axis_gains_reach_their_axis():
+    """Per-axis gains: each position channel's differentiator gets its own row, and a loop
+    whose axes share gains gives bitwise the paper observer's step."""
+    rows = np.array([[3.0, 2.5, 1.5, 1.1], [4.0, 3.0, 2.0, 1.3], [2.0, 1.5, 1.2, 0.9]])
+    obs = hj.HOSMObserver(position_gains=rows, yaw_gains=(1.7, 1.2),
+                          filter_time_constant=(0.05, 0.04, 0.03, 0.02))  # fmt: skip
+    *pos, yaw = obs.differentiators()
+    for p, r in zip(pos, rows, strict=True):
+        np.testing.assert_array_equal(p.gains, r)
+    np.testing.assert_array_equal(yaw.gains, [1.7, 1.2])
+    # a per-axis observer whose rows are the paper's steps exactly as the paper's observer
+    paper = hj.HOSMObserver()
+    same = hj.HOSMObserver(position_gains=np.tile([3.0, 2.5, 1.5, 1.1], (3, 1)),
+                           yaw_gains=(1.5, 1.1))  # fmt: skip
+    rng = np.random.default_rng(0)
+    state = paper.init(rng.normal(size=4), rng.normal(size=(3, 4)) * 0.1, rng.normal(size=2))
+    y, v = rng.normal(size=4) * 0.1, rng.normal(size=4)
+    a, ra = paper.step(state, y, v, 1e-3)
+    b, rb = same.step(state, y, v, 1e-3)
+    for x1, x2 in zip(jax.tree_util.tree_leaves((a, ra)), jax.tree_util.tree_leaves((b, rb)),
+                      strict=True):  # fmt: skip
+        np.testing.assert_array_equal(x1, x2)
+    # the filter time constants act per channel: a faster filter moves its estimate further
+    c, raw = obs.step(state, y, v, 1e-3)
+    gain = -np.expm1(-1e-3 / np.array([0.05, 0.04, 0.03, 0.02]))
+    expected = state.filtered + gain * (np.asarray(raw) - state.filtered)
+    np.testing.assert_allclose(c.filtered, expected, rtol=1e-14)
 
 
 def test_bad_observer_options_name_the_field():
     with pytest.raises(ValueError, match="HOSMObserver.gamma"):
         hj.HOSMObserver(gamma=(3.0, -1.0, 1.5, 1.5))
+    with pytest.raises(ValueError, match="HOSMObserver.position_gains"):
+        hj.HOSMObserver(position_gains=np.ones((2, 4)))
+    with pytest.raises(ValueError, match="HOSMObserver.smoothing_mode"):
+        hj.HOSMObserver(smoothing_mode="fuzzy")
     with pytest.raises(ValueError, match="HOSMObserver.filter_time_constant"):
         hj.HOSMObserver(filter_time_constant=0.0)
     with pytest.raises(ValueError, match="HOSMObserver.discretization"):
@@ -70,7 +107,7 @@ def test_scenario_c_disturbance_estimate_follows_ground_truth(paper_batch):
 
 
 def test_lumped_disturbance_equals_formula_13_with_true_inner_state():
-    """xi_1 = A_x''/m + a14 A_p + a15 A_q, ..., xi_4 = a45 A_q + a46 A_r (MODEL.md)."""
+    """xi_1 = A_x''/m + a14 A_p + a15 A_q, ..., xi_4 = a45 A_q + a46 A_r (`docs/model.md`)."""
     amp = np.array([0.8, -0.6, 0.5, 0.09, 0.05, 0.2])
     w = np.array([0.7, 0.4, 0.9, 0.3, 0.5, 0.6])
     ph = np.array([0.1, 0.5, -0.3, 0.2, 0.4, -0.1])

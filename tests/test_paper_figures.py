@@ -3,6 +3,7 @@ report's numbers are recomputed from the datasets read back from disk."""
 
 import math
 
+import numpy as np
 import pytest
 
 import hosmjax as hj
@@ -81,11 +82,16 @@ def test_quick_figures_with_tuned_gains(tmp_path):
     record = tuned.to_dict()
     for b in BATCHES:
         ds = hj.read_dataset(out / "data" / f"{b}.nc")
-        assert json.loads(ds.attrs["gains"]) == record and ds.attrs["gains_source"] == str(path)
+        # equal to the last bits (the file's gains pass through their log coordinates)
+        assert hj.same_gains(json.loads(ds.attrs["gains"]), record)
+        assert ds.attrs["gains_source"] == str(path)
         loop = json.loads(ds.attrs["loop"])  # the loop that was simulated
-        assert loop["observer"]["gamma"] == record["gamma"]
-        assert loop["observer"]["alpha"] == record["alpha"]
-        assert loop["controller"]["position"] == record["lambda_position"]
+        obs = loop["observer"]  # per axis: (gamma_1..3, alpha_4) of x, y, z; (gamma_4, alpha_6)
+        gamma, alpha = record["gamma"], record["alpha"]
+        np.testing.assert_allclose(obs["position_gains"], [gamma[:3] + alpha[:1]] * 3, rtol=1e-12)
+        np.testing.assert_allclose(obs["yaw_gains"], [gamma[3], alpha[1]], rtol=1e-12)
+        np.testing.assert_allclose(loop["controller"]["position"], record["lambda_position"],
+                                   rtol=1e-12)  # fmt: skip
     assert all((out / f"{n}.png").is_file() for n in FIGURES)
     text = (out / "claims.md").read_text()
     assert "Tuned gains, not the paper's" in text and str(path) in text

@@ -1,5 +1,6 @@
-"""Gain tuning: parameterisation, aggregation, configuration, and AD gradients of the
-smoothed closed-loop objective against finite differences."""
+"""Gain tuning: the objective and its aggregates, the surrogate against the exact loop, the AD
+gradient against central differences, the alpha-order blend, the three optimisers (the exact
+training objective never rises across accepted gradient steps), and the tuning file."""
 
 import equinox as eqx
 import jax
@@ -11,37 +12,7 @@ import pytest
 import hosmjax as hj
 from hosmjax._tuning import parse_tuning
 
-
-def test_paper_gains_give_the_paper_design():
-    g = hj.TunableGains.paper()
-    loop = g.apply(hj.paper_loop())
-    np.testing.assert_allclose(loop.controller.position, [625.0, 500.0, 150.0, 20.0], rtol=1e-12)
-    np.testing.assert_allclose(loop.controller.yaw, [25.0, 10.0], rtol=1e-12)
-    np.testing.assert_allclose(loop.observer.gamma, [3.0, 2.5, 1.5, 1.5], rtol=1e-14)
-    np.testing.assert_allclose(loop.observer.alpha, [1.1, 1.1], rtol=1e-14)
-    back = hj.TunableGains.from_dict(g.to_dict())
-    for a, b in zip(jax.tree_util.tree_leaves(g), jax.tree_util.tree_leaves(back), strict=True):
-        np.testing.assert_allclose(a, b, rtol=1e-14)
-
-
-def test_every_candidate_is_hurwitz_and_positive():
-    rng = np.random.default_rng(0)
-    g = hj.TunableGains.paper()
-    flat, unravel = jax.flatten_util.ravel_pytree(g)
-    for _ in range(20):
-        cand = unravel(flat + jnp.asarray(rng.normal(scale=2.0, size=flat.shape)))
-        loop = cand.apply(hj.paper_loop())
-        for coeffs in (np.asarray(loop.controller.position), np.asarray(loop.controller.yaw)):
-            roots = np.roots(np.concatenate([[1.0], coeffs[::-1]]))
-            assert np.all(roots.real < 0)
-        assert np.all(np.asarray(loop.observer.gamma) > 0)
-
-
-def test_bad_gains_rejected_with_name():
-    with pytest.raises(ValueError, match="position_poles"):
-        hj.TunableGains.from_values(position_poles=(-1.0, -2.0, 3.0, -1.0))
-    with pytest.raises(ValueError, match="gamma"):
-        hj.TunableGains.from_values(gamma=(1.0, -1.0, 1.0, 1.0))
+STUDY = open("sweeps/tuning.toml").read()
 
 
 def test_aggregates():
@@ -53,77 +24,281 @@ def test_aggregates():
     assert float(hj.aggregate(v, "smoothmax", temperature=1e-3)) == pytest.approx(
         10.0 - 1e-3 * np.log(10), rel=1e-6
     )
+    # the weights of the cases' gradients: the derivative of the aggregate
+    np.testing.assert_allclose(hj.aggregate_weights(v, "mean", 0.9), np.full(10, 0.1))
+    w = np.asarray(hj.aggregate_weights(v, "cvar", 0.8))
+    np.testing.assert_allclose(w, [0] * 8 + [0.5, 0.5])
 
 
 def test_tuning_file_is_validated():
-    text = open("sweeps/tuning.toml").read()
-    opts, study = parse_tuning(text)
-    assert opts["train_cases"] + opts["valid_cases"] <= study.n_cases
-    with pytest.raises(ValueError, match="tuning.stepz"):
-        parse_tuning(text + "stepz = 3\n")
-    with pytest.raises(ValueError, match="tuning.learning_rate"):
-        parse_tuning(text.replace("learning_rate = 0.1", "learning_rate = -1.0"))
+    opts, study = parse_tuning(STUDY)
+    assert opts["train_cases"] >= 128
+    assert study.n_points == 2  # both readings of "switched on"
+    with pytest.raises(ValueError, match="tuning.stepz: unknown key"):
+        parse_tuning(STUDY + "stepz = 3\n")
+    with pytest.raises(ValueError, match="tuning.step_size"):
+        parse_tuning(STUDY.replace("step_size = 0.5", "step_size = -1.0"))
+    with pytest.raises(ValueError, match="tuning.learning_rate: unknown key"):
+        parse_tuning(STUDY + "learning_rate = 0.1\n")
     with pytest.raises(ValueError, match="tuning.tune"):
-        parse_tuning(text.replace('tune = ["gamma",', 'tune = ["lambda",'))
+        parse_tuning(STUDY.replace('tune = ["gamma",', 'tune = ["lambda",'))
+    with pytest.raises(ValueError, match="tuning.budget_s must lie in \\(0.0, inf\\)"):
+        parse_tuning(STUDY.replace("budget_s = 300.0", "budget_s = 0.0"))
+    with pytest.raises(ValueError, match="tuning.methods"):
+        parse_tuning(STUDY.replace('methods = ["gradient",', 'methods = ["adam",'))
+    with pytest.raises(ValueError, match="no \\[tuning\\] table"):
+        parse_tuning(STUDY.split("[tuning]")[0])
+
+
+def test_study_batch_joins_both_readings_and_splits_evenly():
+    opts, study = parse_tuning(STUDY)
+    idx = hj.split_indices(study, 8)
+    np.testing.assert_array_equal(idx, [0, 1, 2, 3, study.cases, study.cases + 1,
+                                        study.cases + 2, study.cases + 3])  # fmt: skip
+    loop, cases, config = hj.study_batch(study, idx)
+    delayed = np.asarray(cases.disturbance.terms[0].delayed)[:, 0]
+    np.testing.assert_array_equal(delayed, [0, 0, 0, 0, 1, 1, 1, 1])
+    assert config.log_every == 1 and config.dt == 1e-3
+    with pytest.raises(ValueError, match="cannot be split evenly"):
+        hj.split_indices(study, 7)
 
 
 @pytest.fixture(scope="module")
 def small_problem():
     cases = hj.stack_cases([hj.paper_case("b"), hj.paper_case("c")])
     cfg = hj.SimulationConfig(dt=2e-3, duration=1.0, log_every=1)
-    weights = hj.ObjectiveWeights(settle=0.2, chattering=1e-3, estimation=1.0)
+    weights = hj.ObjectiveWeights(settle=0.2, chattering=1e-4, estimation=1.0)
     return cases, cfg, weights
 
 
-def test_forward_gradient_matches_central_differences(small_problem):
+def test_relative_surrogate_reproduces_the_exact_loop(small_problem):
+    """The surrogate with relative widths (the sign exact) has the exact loop's chattering
+    and tracking to a fraction of a percent; the absolute smoothing of every level, the sign
+    included, loses most of the chattering (why the old gradient tuning diverged)."""
+    cases, _, _ = small_problem
+    cfg = hj.SimulationConfig(dt=1e-3, duration=2.0, log_every=1)  # the tuning studies' step
+    loop = hj.paper_loop()
+    g = hj.TunableGains.paper()
+
+    def metrics(c, mode):
+        lp = g.apply(loop, c, mode)
+        return jax.jit(lambda cs: hj.batch_metrics(lp, cs, cfg, 0.2, 50, False))(cases)
+
+    exact = metrics(0.0, "relative")
+    rel = metrics(100.0, "relative")
+    ab = metrics(1e-2, "absolute")
+    np.testing.assert_allclose(rel.chattering, exact.chattering, rtol=5e-3)
+    np.testing.assert_allclose(rel.mse_tracking, exact.mse_tracking, rtol=5e-3)
+    # the former surrogate: 40 % of the chattering after 2 s (16 % over the 8 s of the study)
+    assert np.all(np.asarray(ab.chattering) < 0.5 * np.asarray(exact.chattering))
+
+
+def test_reverse_gradient_matches_central_differences(small_problem):
+    """The per-case reverse-mode gradient of the surrogate objective (the FO estimate)
+    against central differences of the same objective: the error falls at second order
+    until rounding, and the per-case rows sum to the gradient of the mean."""
     cases, cfg, weights = small_problem
-    tuner = hj.Tuner(base=hj.paper_loop(), config=cfg, weights=weights, smoothing=1e-2,
-                     segment=50, mode="forward")  # fmt: skip
-    g0 = hj.TunableGains.paper()
-    params, frozen = eqx.partition(g0, hj.tune_mask(filter_time_constant=True))
-    val, grad = eqx.filter_jit(tuner.value_and_grad)(params, frozen, cases)
+    tuner = hj.Tuner(base=hj.paper_loop(), config=cfg, weights=weights, segment=50)
+    params, frozen = eqx.partition(hj.TunableGains.paper(), hj.tune_mask(filter_time_constant=True))
     flat, unravel = jax.flatten_util.ravel_pytree(params)
-    gflat, _ = jax.flatten_util.ravel_pytree(grad)
-    loss = jax.jit(lambda v: tuner.loss(eqx.combine(unravel(v), frozen), cases, smooth=True))
-    assert float(loss(flat)) == pytest.approx(float(val), rel=1e-12)
-    for i in (0, 3, 4, 6, 7, 11):
-        errs = []
-        for h in (1e-4, 1e-5, 1e-6):
-            fd = (loss(flat.at[i].add(h)) - loss(flat.at[i].add(-h))) / (2 * h)
-            errs.append(abs(float(fd) / float(gflat[i]) - 1.0))
-        # central differences converge to the AD value at second order (until rounding)
-        assert errs[-1] < 1e-4, (i, errs)
-        assert errs[1] < max(errs[0] / 30, 1e-7) and errs[2] < max(errs[1] / 30, 1e-7), (i, errs)
+    w = jnp.full(2, 0.5)
+    fo = eqx.filter_jit(tuner.case_gradients)(flat, unravel, frozen, cases, w)
+    grads = {"objective": np.asarray(jnp.mean(fo["rows"], 0)),
+             "chattering": np.asarray(jnp.mean(fo["chattering_rows"], 0))}  # fmt: skip
+
+    def terms(v):
+        j, m = tuner.objectives(eqx.combine(unravel(v), frozen), cases, smooth=True)
+        return jnp.stack([jnp.mean(j), jnp.mean(m.chattering)])
+
+    f = jax.jit(terms)
+    np.testing.assert_allclose(f(flat), [jnp.mean(fo["values"]), jnp.mean(fo["chattering"])],
+                               rtol=1e-12)  # fmt: skip
+    for k, name in enumerate(grads):
+        for i in (0, 3, 4, 6, 7, 12):
+            errs = []
+            for h in (1e-4, 1e-5, 1e-6):
+                fd = (f(flat.at[i].add(h))[k] - f(flat.at[i].add(-h))[k]) / (2 * h)
+                errs.append(abs(float(fd) / grads[name][i] - 1.0))
+            assert errs[-1] < 1e-5, (name, i, errs)
+            # second order until the rounding floor (about 1e-7 here)
+            assert errs[1] < max(errs[0] / 30, 1e-6), (name, i, errs)
+            assert errs[2] < max(errs[1] / 30, 1e-6), (name, i, errs)
 
 
 @pytest.mark.slow
 def test_reverse_mode_equals_forward_mode(small_problem):
     cases, cfg, weights = small_problem
-    g0 = hj.TunableGains.paper()
-    params, frozen = eqx.partition(g0, hj.tune_mask())
+    params, frozen = eqx.partition(hj.TunableGains.paper(), hj.tune_mask())
+    flat, unravel = jax.flatten_util.ravel_pytree(params)
+    w = jnp.full(2, 0.5)
     out = {}
     for mode in ("forward", "reverse"):
-        tuner = hj.Tuner(base=hj.paper_loop(), config=cfg, weights=weights, smoothing=1e-2,
-                         segment=50, mode=mode)  # fmt: skip
-        out[mode] = eqx.filter_jit(tuner.value_and_grad)(params, frozen, cases)
-    np.testing.assert_allclose(out["forward"][0], out["reverse"][0], rtol=1e-12)
-    a, _ = jax.flatten_util.ravel_pytree(out["forward"][1])
-    b, _ = jax.flatten_util.ravel_pytree(out["reverse"][1])
-    np.testing.assert_allclose(a, b, rtol=1e-8, atol=1e-12)
+        tuner = hj.Tuner(base=hj.paper_loop(), config=cfg, weights=weights, segment=50, mode=mode)
+        out[mode] = eqx.filter_jit(tuner.case_gradients)(flat, unravel, frozen, cases, w)
+    for k in ("values", "chattering"):
+        np.testing.assert_allclose(out["forward"][k], out["reverse"][k], rtol=1e-12)
+    for k in ("rows", "chattering_rows"):
+        np.testing.assert_allclose(out["forward"][k], out["reverse"][k], rtol=1e-8, atol=1e-12)
 
 
-def test_gradient_and_cma_tuning_keep_the_best_validated_gains(small_problem):
+def test_zeroth_order_samples_are_antithetic_differences(small_problem):
+    """Each case's ZO sample is the central difference of its own exact objective along its
+    own direction (an independent evaluation, case by case)."""
     cases, cfg, weights = small_problem
-    tuner = hj.Tuner(base=hj.paper_loop(), config=cfg, weights=weights, smoothing=1e-2,
-                     segment=50, mode="forward")  # fmt: skip
+    tuner = hj.Tuner(base=hj.paper_loop(), config=cfg, weights=weights, segment=50)
+    params, frozen = eqx.partition(hj.TunableGains.paper(), hj.tune_mask())
+    flat, unravel = jax.flatten_util.ravel_pytree(params)
+    sigma = 0.05
+    z = jax.jit(lambda v, k: hj.zeroth_order_samples(tuner, v, unravel, frozen, cases, k, sigma)
+                )(flat, jax.random.PRNGKey(3))  # fmt: skip
+    assert bool(jnp.all(z["ok"]))
+
+    @jax.jit
+    def exact(v, c):
+        j, m = tuner.objectives(eqx.combine(unravel(v), frozen), c)
+        return j[0], m.chattering[0]
+
+    for i in range(2):
+        one = jax.tree_util.tree_map(lambda a, i=i: a[i : i + 1], cases)
+        (jp, tp), (jm, tm) = exact(flat + sigma * z["delta"][i], one), exact(
+            flat - sigma * z["delta"][i], one)  # fmt: skip
+        assert float(z["u"][i]) == pytest.approx(float(jp - jm) / (2 * sigma), rel=1e-10)
+        assert float(z["u_chattering"][i]) == pytest.approx(float(tp - tm) / (2 * sigma),
+                                                            rel=1e-10)  # fmt: skip
+        assert float(z["centre"][i]) == pytest.approx(float(jp + jm) / 2, rel=1e-12)
+
+
+def test_projected_direction_slides_along_the_chattering_limit():
+    """Near the limit, a gradient whose descent would raise the chattering loses that
+    component (the step stays on the limit's tangent); far below, it is left as it is; beyond
+    the limit, the penalty's gradient pushes back."""
+    w = hj.ObjectiveWeights(chattering_limit=100.0, chattering_penalty=1.0)
+    g = jnp.asarray([1.0, -1.0])  # descent direction (-1, 1)
+    n = jnp.asarray([0.0, 2.0])  # the chattering grows along +y: descent would raise it
+    d, projected = hj.projected_direction(g, n, jnp.asarray(99.0), w)
+    assert bool(projected)
+    np.testing.assert_allclose(d, [1.0, 0.0])
+    d, projected = hj.projected_direction(g, n, jnp.asarray(50.0), w)
+    assert not bool(projected)
+    np.testing.assert_allclose(d, g)
+    d, _ = hj.projected_direction(g, n, jnp.asarray(110.0), w)
+    np.testing.assert_allclose(d, [1.0, 2 * 0.1 / 100.0 * 2.0])
+    # a descent that lowers the chattering is never projected
+    d, projected = hj.projected_direction(-g, n, jnp.asarray(99.0), w)
+    assert not bool(projected)
+
+
+def test_clip_rows_bounds_an_exploding_case_and_keeps_the_rest():
+    """One case's pathwise gradient blown up (or non-finite) sets the mean's direction alone;
+    clipped to `clip` times the median norm, it is bounded and the other rows are unchanged."""
+    rng = np.random.default_rng(0)
+    rows = rng.normal(size=(9, 5))
+    rows[2] *= 1e70
+    rows[5, 1] = np.nan
+    out, n = hj.clip_rows(jnp.asarray(rows), 10.0)
+    norms = np.linalg.norm(rows, axis=1)
+    med = np.median(np.delete(norms, 5))
+    np.testing.assert_allclose(np.linalg.norm(out[2]), 10.0 * med, rtol=1e-12)
+    np.testing.assert_allclose(out[2] / np.linalg.norm(out[2]), rows[2] / norms[2], rtol=1e-12)
+    np.testing.assert_array_equal(out[5], 0.0)
+    keep = [0, 1, 3, 4, 6, 7, 8]
+    np.testing.assert_array_equal(out[np.array(keep)], rows[keep])
+    assert int(n) == 2
+    same, n0 = hj.clip_rows(jnp.asarray(rows[keep]), 10.0)
+    np.testing.assert_array_equal(same, rows[keep])
+    assert int(n0) == 0
+
+
+def test_blend_weights_by_variance_and_detects_bias():
+    """The alpha-order blend on synthetic per-case samples with a known gradient: unbiased
+    independent estimates get inverse-variance weights; a biased first-order estimate is
+    weighted down; the blend's error is below both estimates' when both are unbiased."""
+    rng = np.random.default_rng(0)
+    # many dimensions: the estimated squared bias is a chi-square of d degrees of freedom
+    # about zero, d = 1000 keeps its spread within 5 % of the noise
+    n, d = 4000, 1000
+    g = rng.normal(size=d)
+    fo = g + 0.5 * rng.normal(size=(n, d))  # variance 0.25 per component
+    zo = g + 1.0 * rng.normal(size=(n, d))  # variance 1
+    est, info = hj.blend(jnp.asarray(fo), jnp.asarray(zo))
+    assert float(info["alpha"]) == pytest.approx(1.0 / 1.25, abs=0.06)  # 1 / (0.25 + 1)
+    err = np.linalg.norm(np.asarray(est) - g)
+    assert err < np.linalg.norm(fo.mean(0) - g) * 1.1
+    biased = fo + 0.2  # a bias far beyond the noise of the difference (0.018 per component)
+    _, info_b = hj.blend(jnp.asarray(biased), jnp.asarray(zo))
+    assert float(info_b["alpha"]) < 0.05
+    assert float(info_b["bias2"]) == pytest.approx(d * 0.04, rel=0.1)
+
+
+def test_gradient_tuning_never_raises_the_exact_training_objective(small_problem):
+    """Across accepted steps the exact training objective falls (the line search's value is
+    the exact loop's); the returned gains are the best validated ones, evaluated exactly."""
+    cases, cfg, weights = small_problem
+    tuner = hj.Tuner(base=hj.paper_loop(), config=cfg, weights=weights, segment=50)
+    paper = hj.TunableGains.paper()
+    best, history = hj.tune_gradient(tuner, paper, cases, cases, steps=3)
+    exact = eqx.filter_jit(tuner.exact_loss)
+    train = [r["train"] for r in history]
+    assert np.all(np.diff(train) <= 0.0), train
+    assert train[-1] < train[0]
+    accepted = [r for r in history[1:] if r["accepted"]]
+    assert accepted, history
+    # the blend runs too, its weight a convex one
+    _, hist_blend = hj.tune_gradient(tuner, paper, cases, cases, steps=2, estimator="blend")
+    for r in hist_blend[1:]:
+        assert 0.0 <= r["alpha"] <= 1.0
+    assert np.all(np.diff([r["train"] for r in hist_blend]) <= 0.0)
+    valid = [r["valid"] for r in history if "valid" in r]
+    assert float(exact(best, cases)) == pytest.approx(min(valid), rel=1e-12)
+
+
+def test_cma_and_random_search_keep_the_best_validated_gains(small_problem):
+    cases, cfg, weights = small_problem
+    tuner = hj.Tuner(base=hj.paper_loop(), config=cfg, weights=weights, segment=50)
     paper = hj.TunableGains.paper()
     exact = eqx.filter_jit(tuner.exact_loss)
     start = float(exact(paper, cases))
-    for tune, kwargs in ((hj.tune_gradient, dict(steps=2, eval_every=1)),
-                         (hj.tune_cma, dict(budget=9, popsize=4))):  # fmt: skip
-        best, history = tune(tuner, paper, cases, cases, **kwargs)
+    for tune, kw in ((hj.tune_cma, dict(generations=2, popsize=4)),
+                     (hj.tune_random, dict(batches=2, batch_size=3))):  # fmt: skip
+        best, history = tune(tuner, paper, cases, cases, **kw)
         valid = [r["valid"] for r in history if "valid" in r]
         assert valid[0] == pytest.approx(start, rel=1e-12)
-        # the returned gains are the best validated ones, evaluated on the exact loop
         assert float(exact(best, cases)) == pytest.approx(min(valid), rel=1e-12)
-        assert history[-1]["sims"] <= kwargs.get("budget", 10**9)
+        assert len(history) == 3
+
+
+def test_failing_candidates_are_recorded_never_nan(small_problem):
+    """Candidates far outside the useful range make the loop fail: they are scored by the
+    failure penalty (or as infinite) and counted, and no NaN reaches the returned gains."""
+    cases, cfg, weights = small_problem
+    tuner = hj.Tuner(base=hj.paper_loop(), config=cfg, weights=weights, segment=50)
+    paper = hj.TunableGains.paper()
+    best, history = hj.tune_random(tuner, paper, cases, cases, batches=1, batch_size=4,
+                                   sigma=8.0)  # fmt: skip
+    assert np.all(np.isfinite(jax.flatten_util.ravel_pytree(best)[0]))
+    params, frozen = eqx.partition(paper, hj.tune_mask())
+    flat, unravel = jax.flatten_util.ravel_pytree(params)
+    wild = eqx.combine(unravel(flat + 12.0), frozen)  # gains e^12 times the paper's
+    j, m = eqx.filter_jit(lambda g, c: tuner.objectives(g, c))(wild, cases)
+    assert np.all(np.asarray(m.failed))
+    assert np.all(np.asarray(j) >= weights.failure * 0.9)
+    with pytest.raises(ValueError, match="steps must be >= 1"):
+        hj.tune_gradient(tuner, paper, cases, cases, steps=0)
+    with pytest.raises(ValueError, match="budget_s must be > 0"):
+        hj.tune_cma(tuner, paper, cases, cases, budget_s=0.0)
+
+
+def test_tune_command_rejects_bad_arguments(tmp_path, capsys):
+    from hosmjax._cli import main
+
+    for argv, msg in ((["--steps", "0"], "--steps must be >= 1"),
+                      (["--budget", "0"], "--budget must be > 0"),
+                      (["--steps", "-3"], "--steps must be >= 1")):  # fmt: skip
+        assert main(["tune", "sweeps/tuning.toml", "--out", str(tmp_path / "t"), *argv]) == 2
+        assert msg in capsys.readouterr().err
+    assert main(["tune", str(tmp_path / "missing.toml"), "--out", str(tmp_path / "t")]) == 2
+    assert "cannot read the tuning file" in capsys.readouterr().err
+    bad = tmp_path / "bad.toml"
+    bad.write_text(STUDY.replace("budget_s = 300.0", "budget_s = 0.0"))
+    assert main(["tune", str(bad), "--out", str(tmp_path / "t")]) == 2
+    assert "tuning.budget_s must lie in" in capsys.readouterr().err

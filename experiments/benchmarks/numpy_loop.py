@@ -113,6 +113,10 @@ class LoopDesign:
         obs = loop.observer
         if obs.discretization != "euler" or obs.smoothing != 0.0:
             raise ValueError("only the exact observer with explicit Euler is implemented")
+        rows, tf = np.asarray(obs.position_gains), np.asarray(obs.filter_time_constant)
+        lam = np.atleast_2d(np.asarray(loop.controller.position))
+        if np.any(rows != rows[:1]) or np.any(tf != tf[:1]) or np.any(lam != lam[:1]):
+            raise ValueError("only gains shared by the three position axes are implemented")
         if not isinstance(loop.reference, hj.SmoothReference):
             raise ValueError("only SmoothReference is implemented")
 
@@ -123,9 +127,9 @@ class LoopDesign:
         return cls(
             m=float(nom.m), Ix=float(nom.Ix), Iy=float(nom.Iy), Iz=float(nom.Iz),
             d=float(nom.d),
-            position_gains=vec(loop.controller.position), yaw_gains=vec(loop.controller.yaw),
+            position_gains=vec(lam[0]), yaw_gains=vec(loop.controller.yaw),
             gamma=vec(obs.gamma), alpha=vec(obs.alpha), lipschitz=vec(obs.lipschitz),
-            filter_time_constant=float(obs.filter_time_constant),
+            filter_time_constant=float(tf[0]),
             ref_offset=vec(ref.offset), ref_amplitude=vec(ref.amplitude),
             ref_frequency=vec(ref.frequency), ref_phase=vec(ref.phase),
             ref_climb=vec(ref.climb), ref_climb_time=float(ref.climb_time),
@@ -314,7 +318,7 @@ def reconstruct(design: LoopDesign, obs_pos, obs_yaw, zeta, xi):
     $a$, jerks $j$ and yaw $(\hat\psi, \hat\psi')$, and the thrust states $(\zeta, \xi)$.
 
     With $S_\phi = -m (a_x S_\psi - a_y C_\psi)/\zeta$ and
-    $S_\theta = -m (a_x C_\psi + a_y S_\psi)/(\zeta C_\phi)$ (24, MODEL.md correction 1),
+    $S_\theta = -m (a_x C_\psi + a_y S_\psi)/(\zeta C_\phi)$ (24, `docs/model.md` correction 1),
     $\hat\phi = \arcsin S_\phi$, $\hat\theta = \arcsin S_\theta$. Their rates by the chain rule
     along $(a' = j, \psi' = \hat\psi', \zeta' = \xi)$: with $g_x = j_x + a_y \hat\psi'$,
     $g_y = j_y - a_x \hat\psi'$,

@@ -12,8 +12,9 @@ Sections (each measured in this process, float64):
    (`bench_stages.py`).
 3. `lie`: the AD Lie terms against a closed form of the same terms (the sympy derivation of
    `tests/symbolic_quadrotor.py`, `bench_lie.py`).
-4. `tuning`: forward and gradient cost of the tuning objective (smoothed loop, reverse
-   mode with checkpointed segments) on a small batch.
+4. `tuning`: the cost of the tuning gradients (the surrogate's first-order gradient in
+   reverse and forward mode, the exact loop's zeroth-order samples) as multiples of one exact
+   forward pass of the same batch, with compile times and XLA's memory estimates.
 5. `numpy`: the NumPy implementation of the same loop batched over cases
    (`numpy_loop.py`), the yardstick.
 
@@ -38,6 +39,7 @@ if "jax" not in sys.modules and "--xla_force_host_platform_device_count" not in 
     ).strip()
 
 import argparse  # noqa: E402
+import dataclasses  # noqa: E402
 import json  # noqa: E402
 import platform  # noqa: E402
 import statistics  # noqa: E402
@@ -46,6 +48,7 @@ from pathlib import Path  # noqa: E402
 
 import equinox as eqx  # noqa: E402
 import jax  # noqa: E402
+import jax.flatten_util  # noqa: E402
 import numpy as np  # noqa: E402
 from jax.sharding import Mesh, PartitionSpec  # noqa: E402
 
@@ -235,48 +238,60 @@ def bench_lie_terms(n, repeats):
     return dict(rows=rows, ratio=ratio, max_relative_difference=err, n=n)
 
 
-def bench_tuning(n_cases, duration, repeats, modes=("forward",)):
-    """Forward (exact loop) and gradient (smoothed loop, both modes) cost of the tuning
-    objective on `n_cases` cases over `duration` seconds."""
-    config = hj.SimulationConfig(dt=1e-3, duration=duration, log_every=10)
-    cases = batch_cases(n_cases)
+def bench_tuning(n_cases, duration, repeats, modes=("reverse", "forward")):
+    """Cost of the tuning gradients against one exact forward pass of the same batch: the
+    surrogate's per-case first-order gradients (reverse mode over a batched design, the
+    tuner's default; forward mode, one tangent per tuned gain), the exact loop's zeroth-order
+    samples (2N cases), and the exact objective itself; compile time and XLA's memory
+    estimate of each program. The cases are the default tuning study's
+    (`sweeps/tuning.toml`, both readings), `duration` seconds at dt = 1e-3."""
+    opts, study = hj.parse_tuning((HERE.parents[1] / "sweeps" / "tuning.toml").read_text())
+    study = dataclasses.replace(study, cases=max(study.cases, -(-n_cases // study.n_points)))
+    base, cases, config = hj.study_batch(study, hj.split_indices(study, n_cases))
+    config = hj.SimulationConfig(dt=config.dt, duration=duration, log_every=1)
+    weights = hj.ObjectiveWeights(settle=min(opts["settle"], duration / 2),
+                                  chattering_limit=900.0, chattering_penalty=1.0)  # fmt: skip
     gains = hj.TunableGains.paper()
     params, frozen = eqx.partition(gains, hj.tune_mask())
+    flat, unravel = jax.flatten_util.ravel_pytree(params)
+    w = jax.numpy.full(n_cases, 1.0 / n_cases)
     steps = n_cases * config.n_steps
-    out = {}
-    for mode in modes:
-        tuner = hj.Tuner(
-            base=hj.paper_loop(), config=config, weights=hj.ObjectiveWeights(), mode=mode,
-            segment=max(1, config.n_steps // 4),
-        )  # fmt: skip
-        options = hj.backend_compiler_options()
-        calls = {
-            "exact objective": eqx.filter_jit(
-                lambda g, c, t=tuner: t.exact_loss(g, c), compiler_options=options
-            ),
-            "value_and_grad": eqx.filter_jit(
-                lambda p_, c, t=tuner: t.value_and_grad(p_, frozen, c), compiler_options=options
-            ),
-        }
-        row = {}
-        for what, fn in calls.items():
-            arg = gains if what == "exact objective" else params
-            if what == "exact objective" and mode != modes[0]:
-                continue  # the same exact loop whatever the gradient mode
+    options = hj.backend_compiler_options()
+    rows = {}
+
+    def measure(name, fn, *args):
+        t0 = time.perf_counter()
+        compiled = jax.jit(fn, compiler_options=options).lower(*args).compile()
+        compile_s = time.perf_counter() - t0
+        mem = compiled.memory_analysis()
+        jax.block_until_ready(compiled(*args))
+        times = []
+        for _ in range(repeats):
             t0 = time.perf_counter()
-            jax.block_until_ready(fn(arg, cases))
-            first = time.perf_counter() - t0
-            times = []
-            for _ in range(repeats):
-                t0 = time.perf_counter()
-                jax.block_until_ready(fn(arg, cases))
-                times.append(time.perf_counter() - t0)
-            med = statistics.median(times)
-            row[what] = dict(median_s=med, first_call_s=first, ns_per_case_step=1e9 * med / steps)
-            print(f"  {mode:8s} {what:16s} {1e9 * med / steps:9.0f} ns/case-step "
-                  f"(first call {first:5.1f} s)", flush=True)  # fmt: skip
-        out[mode] = row
-    return dict(n_cases=n_cases, duration=duration, modes=out)
+            jax.block_until_ready(compiled(*args))
+            times.append(time.perf_counter() - t0)
+        med = statistics.median(times)
+        est = (mem.temp_size_in_bytes + mem.argument_size_in_bytes + mem.output_size_in_bytes)
+        rows[name] = dict(median_s=med, compile_s=compile_s, ns_per_case_step=1e9 * med / steps,
+                          xla_memory_mib=est / 2**20)  # fmt: skip
+
+    for mode in modes:
+        tuner = hj.Tuner(base=base, config=config, weights=weights, mode=mode)
+        if "exact objective" not in rows:
+            measure("exact objective", lambda v, c, t=tuner: t.exact_loss(
+                eqx.combine(unravel(v), frozen), c), flat, cases)  # fmt: skip
+            zo = lambda v, c, k, t=tuner: hj.zeroth_order_samples(  # noqa: E731
+                t, v, unravel, frozen, c, k, 0.05)["u"]  # fmt: skip
+            measure("zeroth-order samples (2N)", zo, flat, cases, jax.random.PRNGKey(0))
+        measure(f"first-order gradient, {mode}", lambda v, c, t=tuner: t.case_gradients(
+            v, unravel, frozen, c, w), flat, cases)  # fmt: skip
+    base_s = rows["exact objective"]["median_s"]
+    for name, r in rows.items():
+        r["multiple_of_exact"] = r["median_s"] / base_s
+        print(f"  {name:32s} {r['ns_per_case_step']:8.0f} ns/case-step = "
+              f"{r['multiple_of_exact']:5.2f} x exact; compile {r['compile_s']:5.1f} s; XLA "
+              f"memory {r['xla_memory_mib']:7.1f} MiB", flush=True)  # fmt: skip
+    return dict(n_cases=n_cases, duration=duration, tuned=int(flat.size), rows=rows)
 
 
 def bench_numpy(sizes, steps, repeats):
@@ -310,8 +325,8 @@ def main(argv=None) -> int:
     p.add_argument("--sections", nargs="+", default=["loop", "stages", "lie", "tuning", "numpy"],
                    choices=["loop", "stages", "lie", "tuning", "numpy"])  # fmt: skip
     p.add_argument(
-        "--tuning-modes", nargs="+", default=["forward"], choices=["forward", "reverse"],
-        help="gradient modes of the tuning section (reverse mode compiles for minutes)",
+        "--tuning-modes", nargs="+", default=["reverse", "forward"],
+        choices=["forward", "reverse"], help="gradient modes of the tuning section",
     )  # fmt: skip
     p.add_argument("--quick", action="store_true", help="small sizes and horizons (smoke run)")
     p.add_argument("--out", default="experiments/benchmarks/results/suite.json")
@@ -352,7 +367,7 @@ def main(argv=None) -> int:
     if "tuning" in a.sections:
         print("tuning objective:", flush=True)
         results["tuning"] = bench_tuning(
-            4 if a.quick else 64, 0.04 if a.quick else 0.4, a.repeats, tuple(a.tuning_modes)
+            4 if a.quick else 128, 0.04 if a.quick else 2.0, a.repeats, tuple(a.tuning_modes)
         )
     if "numpy" in a.sections:
         print("NumPy yardstick (same loop, batched over cases):", flush=True)
