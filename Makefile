@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 figures: $(STAMP)
-	$(PY) -m paper_figures --out paper_figures/out
+	$(PY) -m paper_figures --out paper_figures/out --readme-copies
 
 test: $(STAMP)
 	$(PY) -m pytest -q -m "not slow"

@@ -3,12 +3,38 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
 
 
+def _check_output_file(path: Path, option: str, suffix: str, force: bool) -> None:
+    """Refuse, before any work, an output file that cannot or must not be written: the wrong
+    suffix, a directory, a missing or read-only parent, an existing file without --force."""
+    if path.suffix != suffix:
+        raise ValueError(f"{option} must name a {suffix} file; got {str(path)!r}")
+    if path.is_dir():
+        raise ValueError(f"{option} {str(path)!r} is a directory; give a {suffix} file name")
+    parent = path.parent  # created if missing: the nearest existing one must be writable
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        raise ValueError(f"{option}: {str(parent)!r} is not a directory")
+    if not os.access(parent, os.W_OK):
+        raise ValueError(f"{option}: the directory {str(parent)!r} is not writable")
+    if path.exists() and not force:
+        raise ValueError(f"{option} {str(path)!r} exists; pass --force to overwrite it")
+
+
 def _cmd_simulate(args) -> int:
+    out = Path(args.out)
+    _check_output_file(out, "--out", ".nc", args.force)
+    plot_stem = Path(args.plot) if args.plot else out.with_suffix("")
+    if plot_stem.suffix in (".png", ".pdf"):
+        plot_stem = plot_stem.with_suffix("")
+    for ext in (".png", ".pdf"):
+        _check_output_file(plot_stem.with_suffix(ext), "--plot", ext, args.force)
     from ._dataset import write_dataset
     from ._plots import plot_overview, save_figure
     from ._scenarios import SCENARIO_TITLES, paper_config, paper_loop, run_scenarios
@@ -27,10 +53,10 @@ def _cmd_simulate(args) -> int:
     _, ds = run_scenarios(
         [(args.scenario, args.reading)], loop=loop, config=config, noise_std=args.noise
     )
-    out = write_dataset(ds, args.out)
-    plot_path = Path(args.plot) if args.plot else out.with_suffix("")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out = write_dataset(ds, out)
     fig = plot_overview(ds, 0, title=f"scenario {SCENARIO_TITLES[args.scenario]}, {args.reading}")
-    paths = save_figure(fig, str(plot_path))
+    paths = save_figure(fig, str(plot_stem))
     status = int(ds.final_status.values[0])
     e = abs(ds.tracking_error.isel(case=0, time=-1)).max().item()
     print(f"wrote {out} and {', '.join(paths)} in {time.perf_counter() - t0:.1f} s")
@@ -161,23 +187,39 @@ def _cmd_bench(args) -> int:
     return subprocess.run(cmd, env=env, check=False).returncode
 
 
+class _DefaultsFormatter(argparse.HelpFormatter):
+    """Help texts end with their default, unless they state it or there is none."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if (action.default in (None, False, argparse.SUPPRESS) or "default" in text
+                or not action.option_strings):  # fmt: skip
+            return text
+        return f"{text} (default: %(default)s)".strip()
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="hosmjax", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
 
     s = sub.add_parser("simulate", help="simulate one of the paper's scenarios")
-    s.add_argument("--scenario", choices=("a", "b", "c"), default="a")
-    s.add_argument("--reading", choices=("literal", "delayed"), default="literal")
-    s.add_argument("--out", required=True, help="netCDF file to write")
-    s.add_argument("--plot", default=None, help="plot path stem (default: next to --out)")
-    s.add_argument("--duration", type=float, default=60.0)
-    s.add_argument("--dt", type=float, default=1e-3)
-    s.add_argument("--log-every", type=int, default=10)
-    s.add_argument("--discretization", choices=("euler", "taylor"), default="euler")
-    s.add_argument(
-        "--derivatives", choices=("observer", "true", "finite_difference"), default="observer"
-    )
-    s.add_argument("--inner-state", choices=("reconstructed", "true"), default="reconstructed")
+    s.add_argument("--scenario", choices=("a", "b", "c"), default="a",
+                   help="section V scenario: none, force or moment disturbances")  # fmt: skip
+    s.add_argument("--reading", choices=("literal", "delayed"), default="literal",
+                   help='reading of "switched on" (docs/model.md)')  # fmt: skip
+    s.add_argument("--out", required=True, help="netCDF file to write (.nc)")
+    s.add_argument("--plot", default=None,
+                   help="plot path stem, written as .png and .pdf (default: --out without .nc)")
+    s.add_argument("--force", action="store_true", help="overwrite existing output files")
+    s.add_argument("--duration", type=float, default=60.0, help="simulated time [s]")
+    s.add_argument("--dt", type=float, default=1e-3, help="control period [s]")
+    s.add_argument("--log-every", type=int, default=10, help="log every this many steps")
+    s.add_argument("--discretization", choices=("euler", "taylor"), default="euler",
+                   help="observer discretization")  # fmt: skip
+    s.add_argument("--derivatives", choices=("observer", "true", "finite_difference"),
+                   default="observer", help="source of the output derivatives")  # fmt: skip
+    s.add_argument("--inner-state", choices=("reconstructed", "true"), default="reconstructed",
+                   help="state used by the inner loop")  # fmt: skip
     s.add_argument(
         "--noise", type=float, default=None, help="measurement noise std [m, rad] (default none)"
     )
@@ -250,16 +292,37 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--map", nargs=2, metavar=("X", "Y"), help="inputs of the failure map")
     r.add_argument("--no-plots", action="store_true", help="print the table only")
     r.set_defaults(func=_cmd_report)
+    for command in sub.choices.values():  # every help text shows its default
+        command.formatter_class = _DefaultsFormatter
     return p
 
 
+_RESUME_HINTS = {
+    "montecarlo": "every finished chunk is kept; continue with the same command and --resume",
+    "tune": "the run is lost; rerun the command",
+    "simulate": "nothing was written",
+}
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Run one command. Expected failures (bad input, bad paths, OS errors) print one line
+    naming the file or option and exit with 2; Ctrl-C exits with 130 and says how to go on;
+    anything else is a bug and shows its traceback."""
     args = build_parser().parse_args(argv)
+    name = f"hosmjax {args.command}"
     try:
         return args.func(args)
     except ValueError as exc:
-        print(f"hosmjax: error: {exc}", file=sys.stderr)
+        print(f"{name}: error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"{name}: error: {where}{exc.strerror or exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        hint = _RESUME_HINTS.get(args.command, "")
+        print(f"\n{name}: interrupted" + (f"; {hint}" if hint else ""), file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

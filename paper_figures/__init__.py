@@ -8,7 +8,10 @@
 - ``claims.md``: the paper's claims, each with the number that tests it and a verdict,
   computed from ``data/`` by `paper_figures._claims.compute_claims` (also printed).
 
-Without ``--quick`` it also refreshes ``paper_figures/figures/figNN.png`` (README copies).
+``--readme-copies`` (what ``make figures`` passes) also refreshes the repository's copies,
+``paper_figures/figures/figNN.png`` and ``paper_figures/FIGURES.md``; without it nothing is
+written outside DIR. It is refused with ``--quick`` and with ``--gains``: the README shows
+the paper's gains at full length.
 
 ``--gains FILE`` (a gains file written by ``hosmjax tune``) runs every loop with those tuned
 observer and controller gains instead of the paper's: the datasets record them (attributes
@@ -36,8 +39,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="short horizon, coarse log (CI)")
     p.add_argument("--redraw", action="store_true",
                    help="redraw the figures and the claims from the datasets in --out")  # fmt: skip
-    p.add_argument("--no-readme-copies", action="store_true",
-                   help="do not refresh paper_figures/figures/")  # fmt: skip
+    p.add_argument("--readme-copies", action="store_true",
+                   help="also refresh paper_figures/figures/ and FIGURES.md (make figures)")
     p.add_argument("--gains", default=None,
                    help="gains JSON written by `hosmjax tune` (default: the paper's gains)")
     return p
@@ -56,6 +59,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.redraw and args.gains:
         parser.error("--redraw takes the gains from the saved datasets; drop --gains")
+    if args.readme_copies and (args.quick or args.gains):
+        parser.error("--readme-copies refreshes the README's figures of the paper's gains at "
+                     "full length; drop --quick and --gains, or drop --readme-copies")  # fmt: skip
     t_start = time.perf_counter()
 
     def log(msg):
@@ -96,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
         log(f"wrote the {len(FIGURES)} figure datasets figNN.nc")
 
     gains = batch_gains(batches["main"])
-    copies = not (quick or args.no_readme_copies)
+    copies = args.readme_copies
     if copies:
         README_DIR.mkdir(parents=True, exist_ok=True)
     for n in FIGURES:
