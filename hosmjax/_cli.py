@@ -28,6 +28,15 @@ def _check_output_file(path: Path, option: str, suffix: str, force: bool) -> Non
 
 
 def _cmd_simulate(args) -> int:
+    # the options by the names the user typed (the library would name its own fields)
+    if not args.duration > 0:
+        raise ValueError(f"--duration must be > 0 s; got {args.duration}")
+    if not 0 < args.dt <= args.duration:
+        raise ValueError(f"--dt must lie in (0, --duration]; got {args.dt}")
+    if args.log_every < 1:
+        raise ValueError(f"--log-every must be >= 1; got {args.log_every}")
+    if args.noise is not None and not args.noise >= 0:
+        raise ValueError(f"--noise must be >= 0 (m, rad); got {args.noise}")
     out = Path(args.out)
     _check_output_file(out, "--out", ".nc", args.force)
     plot_stem = Path(args.plot) if args.plot else out.with_suffix("")

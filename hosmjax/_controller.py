@@ -118,11 +118,13 @@ def solve_decoupling(delta: Float[Array, "4 4"], rhs: Float[Array, "4"]) -> Floa
     $\bar u_4 = (r_4 - s^\top P^{-1} r_{1:3}) / \sigma$,
     $\bar u_{1:3} = P^{-1} (r_{1:3} - q\,\bar u_4)$.
 
-    For the quadrotor $P = -\tfrac1m R\,\operatorname{diag}$-like (the yaw torque does not
-    reach the positions at order 4, so $q = 0$), invertible exactly when $\Delta$ is
-    ($\zeta \ne 0$, $C_\theta \ne 0$); the result agrees with `jnp.linalg.solve` to the
-    rounding of a well-conditioned 4x4 solve (tested). A batched LAPACK solve of 4x4 systems
-    costs about 0.7 us per case on the reference CPU; this costs a few tens of ns."""
+    For the quadrotor the yaw torque does not reach the positions at order 4 ($q = 0$), $P$
+    is invertible exactly when $\zeta \ne 0$, and the Schur complement is
+    $\sigma = C_\phi / (I_z C_\theta)$: $\Delta$ is singular at $C_\phi = 0$ and undefined
+    at $C_\theta = 0$ ($\det\Delta = -\zeta^2 d^2 C_\phi / (m^3 I_x I_y I_z C_\theta)$,
+    `docs/model.md`, "Relative degree and decoupling"); the result agrees with
+    `jnp.linalg.solve` to the rounding of a well-conditioned 4x4 solve (tested), without a
+    batched LAPACK call per case."""
     P = [[delta[i, j] for j in range(3)] for i in range(3)]
     # adjugate of P (transpose of the cofactor matrix)
     c00 = P[1][1] * P[2][2] - P[1][2] * P[2][1]

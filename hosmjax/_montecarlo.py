@@ -58,6 +58,7 @@ import os
 import re
 import shutil
 import time
+import tomllib
 from pathlib import Path
 
 import jax
@@ -541,6 +542,25 @@ def check_gains(out: Path, recorded: dict | None, gains: dict | None) -> None:
     )
 
 
+def study_differences(old: str, new: str) -> list[str]:
+    """The dotted keys whose values differ between two study files (comments, layout and
+    key order do not count), each as `key (old -> new)`."""
+
+    def flat(d, prefix=""):
+        out = {}
+        for k, v in d.items():
+            if isinstance(v, dict) and not ({"dist", "grid"} & set(v)):
+                out.update(flat(v, f"{prefix}{k}."))
+            else:
+                out[prefix + k] = v
+        return out
+
+    a, b = flat(tomllib.loads(old)), flat(tomllib.loads(new))
+    missing = object()
+    return [f"{k} ({a.get(k, '(unset)')!r} -> {b.get(k, '(unset)')!r})"
+            for k in sorted(set(a) | set(b)) if a.get(k, missing) != b.get(k, missing)]  # fmt: skip
+
+
 def prepare_output(
     out: Path, study: Study, resume: bool, force: bool, gains: dict | None = None
 ) -> bool:
@@ -555,10 +575,12 @@ def prepare_output(
             (out / name).unlink(missing_ok=True)
         shutil.rmtree(out / "chunks", ignore_errors=True)
     elif cfg.exists():
-        if parse_study(cfg.read_text()).text != study.text:
+        changed = study_differences(parse_study(cfg.read_text()).text, study.text)
+        if changed:
             raise ValueError(
-                f"{out} holds a different study (study.toml differs); use another --out or "
-                "--force to discard it"
+                f"{out} holds a different study: {', '.join(changed[:5])}"
+                f"{' and more' if len(changed) > 5 else ''} differ from its study.toml; use "
+                "another --out or --force to discard it"
             )
         check_gains(out, read_gains_record(out), gains)
         if results.exists():

@@ -107,3 +107,13 @@ def test_figures_write_the_readme_copies_only_when_asked(tmp_path, capsys):
             paper_figures.main(["--out", str(tmp_path), "--readme-copies", *extra])
         assert exc.value.code == 2
         assert "--readme-copies" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv, option", [(["--duration", "0"], "--duration"),
+                                          (["--dt", "0"], "--dt"),
+                                          (["--log-every", "0"], "--log-every"),
+                                          (["--noise=-1"], "--noise")])  # fmt: skip
+def test_simulate_options_are_checked_by_their_names(tmp_path, capsys, no_simulation, argv,
+                                                     option):  # fmt: skip
+    assert cli_main(["simulate", "--out", str(tmp_path / "c.nc"), *argv]) == 2
+    _one_line_error(capsys, option)

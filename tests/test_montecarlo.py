@@ -109,9 +109,11 @@ def test_refuses_to_overwrite_and_resume_of_finished_is_a_no_op(reference, study
     with pytest.raises(ValueError, match="finished study"):
         run_study(study, out, chunk_size=CHUNK)
     other = parse_study(STUDY.replace("seed = 11", "seed = 12"))
-    with pytest.raises(ValueError, match="different study"):
+    with pytest.raises(ValueError, match=r"different study: study.seed \(11 -> 12\) differ"):
         run_study(other, out, chunk_size=CHUNK, resume=True)
-    again = run_study(study, out, chunk_size=CHUNK, resume=True)
+    # a comment or another layout is the same study
+    same = parse_study("# the same study, commented\n" + STUDY.replace(" = ", "="))
+    again = run_study(same, out, chunk_size=CHUNK, resume=True)
     xr.testing.assert_identical(again, ds)
 
 
