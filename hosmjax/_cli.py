@@ -308,7 +308,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 _RESUME_HINTS = {
     "montecarlo": "every finished chunk is kept; continue with the same command and --resume",
-    "tune": "the run is lost; rerun the command",
+    "tune": "every finished method left its gains_METHOD.json and history_METHOD.json in --out",
     "simulate": "nothing was written",
 }
 

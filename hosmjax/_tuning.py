@@ -1126,9 +1126,11 @@ def tuning_problem(path: str | Path, **overrides) -> TuningProblem:
 
 
 def run_methods(problem: TuningProblem, *, weights: ObjectiveWeights | None = None,
-                progress: bool = True) -> dict:  # fmt: skip
+                progress: bool = True, out: Path | None = None) -> dict:  # fmt: skip
     """Tune by every method of the problem's options, each for the same wall-time budget,
-    and compare them with the paper's gains on the held-out cases (exact loop)."""
+    and compare them with the paper's gains on the held-out cases (exact loop). With `out`,
+    each method's gains (`gains_METHOD.json`) and history (`history_METHOD.json`) are
+    written as soon as it finishes, so an interruption keeps the finished methods."""
     o = problem.opts
     tuner = problem.tuner(weights)
     common = dict(mask=problem.mask, seed=int(problem.study.seed), budget_s=o["budget_s"])
@@ -1163,6 +1165,9 @@ def run_methods(problem: TuningProblem, *, weights: ObjectiveWeights | None = No
                 batch_size=o["random_batch"], callback=say(method), **common,
             )  # fmt: skip
         runs[method] = dict(gains=g, history=hist, wall_s=time.perf_counter() - t0)
+        if out is not None:
+            save_gains(g, out / f"gains_{method}.json")
+            (out / f"history_{method}.json").write_text(json.dumps(hist, indent=1))
 
     @eqx.filter_jit(compiler_options=backend_compiler_options())
     def evaluate(g, base, cases):
@@ -1192,7 +1197,7 @@ def run_tuning(path: str | Path, out: str | Path, *, progress: bool = True, **ov
     t0 = time.perf_counter()
     problem = tuning_problem(path, **overrides)
     setup_s = time.perf_counter() - t0
-    result = run_methods(problem, progress=progress)
+    result = run_methods(problem, progress=progress, out=out)
     for name, g in result["designs"].items():
         save_gains(g, out / f"gains_{name}.json")
     summary = _summary(problem, result, setup_s, time.perf_counter() - t0)
@@ -1233,7 +1238,7 @@ def run_front(path: str | Path, out: str | Path, *, ratios=None, progress: bool 
         if progress:
             print(f"chattering budget {r:g}x the paper's", flush=True)
         t0 = time.perf_counter()
-        result = run_methods(problem, weights=problem.with_ratio(r), progress=progress)
+        result = run_methods(problem, weights=problem.with_ratio(r), progress=progress, out=sub)
         for name, g in result["designs"].items():
             save_gains(g, sub / f"gains_{name}.json")
         (sub / "comparison.md").write_text(result["table"] + "\n")

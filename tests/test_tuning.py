@@ -2,6 +2,8 @@
 gradient against central differences, the alpha-order blend, the three optimisers (the exact
 training objective never rises across accepted gradient steps), and the tuning file."""
 
+import json
+
 import equinox as eqx
 import jax
 import jax.flatten_util
@@ -302,3 +304,29 @@ def test_tune_command_rejects_bad_arguments(tmp_path, capsys):
     bad.write_text(STUDY.replace("budget_s = 300.0", "budget_s = 0.0"))
     assert main(["tune", str(bad), "--out", str(tmp_path / "t")]) == 2
     assert "tuning.budget_s must lie in" in capsys.readouterr().err
+
+
+def test_run_tuning_writes_every_method_as_it_finishes(tmp_path):
+    """The whole study on a tiny file: one gradient step, one CMA-ES generation, one random
+    batch; every method's gains and history are on disk, the held-out table has every design,
+    and the gains read back give finite, positive observer gains."""
+    text = (STUDY.replace("duration = 8.0", "duration = 0.3")
+            .replace("settle_time = 2.0", "settle_time = 0.1")
+            .replace("cases = 96 ", "cases = 4 ")
+            .replace("train_cases = 128", "train_cases = 2")
+            .replace("valid_cases = 64", "valid_cases = 2")
+            .replace("test_cases = 256", "test_cases = 2")
+            .replace("settle = 2.0", "settle = 0.1")
+            .replace("budget_s = 300.0", "budget_s = 0.001"))  # fmt: skip
+    assert "duration = 0.3" in text and "train_cases = 2" in text and "cases = 4 " in text
+    path = tmp_path / "tiny.toml"
+    path.write_text(text)
+    out = tmp_path / "out"
+    summary = hj.run_tuning(path, out, progress=False, cma_popsize=4, random_batch=2)
+    for m in ("gradient", "cma", "random"):
+        hist = json.loads((out / f"history_{m}.json").read_text())
+        assert len(hist) >= 2 and hist[0]["step"] == 0  # the start and at least one iteration
+        g = hj.load_gains(out / f"gains_{m}.json")
+        assert np.all(np.isfinite(g.position_gains)) and np.all(g.position_gains > 0)
+    assert [r["design"] for r in summary["held_out"]] == ["paper", "gradient", "cma", "random"]
+    assert (out / "comparison.md").is_file() and (out / "convergence.png").is_file()
