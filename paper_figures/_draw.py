@@ -44,9 +44,10 @@ _EXTREMES = {
 FIGURE_DATA = {
     "fig03": (["a-literal"], ["reference", "true_state"]),
     "fig04": (["a-literal", "a-literal-noisy"], ["estimate", "true_derivative"]),
-    "fig05": (["a-literal"], ["estimate", "true_derivative"]),
-    "fig06": (["a-literal"], ["estimate", "true_derivative"]),
-    "fig07": (["a-literal"], ["estimate", "true_derivative"]),
+    # the paper shows figures 5 to 11 under scenario (b) (section V, b))
+    "fig05": (["b-literal"], ["estimate", "true_derivative"]),
+    "fig06": (["b-literal"], ["estimate", "true_derivative"]),
+    "fig07": (["b-literal"], ["estimate", "true_derivative"]),
     "fig08": (["b-literal", "b-delayed"], ["reference", "true_state", "tracking_error"]),
     "fig09": (["b-literal", "b-delayed"], ["tracking_error"]),
     "fig10": (["b-literal", "b-delayed"], ["rotor_forces", *_EXTREMES["rotor_forces"]]),
@@ -176,7 +177,7 @@ def fig04(ds):
 
 
 def _fig_derivs(ds, o, name):
-    c = ds.sel(case="a-literal", output=o)
+    c = ds.sel(case="b-literal", output=o)
     t = c.time.values
     s = _thin(t.size)
     z = t <= 2.0
@@ -193,7 +194,7 @@ def _fig_derivs(ds, o, name):
                 ax.set_ylabel(f"{OUT_LAB[o][:-1]}{ORDER_NAME[k]}$ [{DER_UNIT[k]}]")
         if k == 0:
             axes[k, 0].legend(loc="upper right")
-    axes[0, 0].set_title("whole run, scenario (a)")
+    axes[0, 0].set_title("whole run, scenario (b), literal reading")
     axes[0, 1].set_title("first 2 s (observer convergence)")
     for ax in axes[-1]:
         ax.set_xlabel("time [s]")

@@ -10,7 +10,8 @@ FIGURE_NOTES = {
     "fig03": "reference of scenario (a) and the response (the paper gives no reference; "
     "this one is the library's choice).",
     "fig04": "|estimate - true| of every output derivative, noise-free and with noise.",
-    "fig05": "true and estimated $x_0$, $x_0'$, $x_0''$, $x_0'''$ under (a).",
+    "fig05": "true and estimated $x_0$, $x_0'$, $x_0''$, $x_0'''$ under (b), literal reading "
+    "(the paper's text shows figures 5 to 11 under (b)).",
     "fig06": "the same for $y_0$.",
     "fig07": "the same for $z_0$.",
     "fig08": "missing from the extraction; $\\psi$ under (b) is the natural reading.",

@@ -306,6 +306,7 @@ def test_tune_command_rejects_bad_arguments(tmp_path, capsys):
     assert "tuning.budget_s must lie in" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # about 100 s of compilation on two cores
 def test_run_tuning_writes_every_method_as_it_finishes(tmp_path):
     """The whole study on a tiny file: one gradient step, one CMA-ES generation, one random
     batch; every method's gains and history are on disk, the held-out table has every design,
