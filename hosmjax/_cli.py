@@ -99,6 +99,16 @@ def _cmd_montecarlo(args) -> int:
                 "jax; jax.distributed.initialize(); from hosmjax._cli import main; "
                 'main()" montecarlo ...` (see hosmjax._montecarlo)'
             ) from None
+    if args.chunk_size < 1:
+        raise ValueError(f"--chunk-size must be >= 1 (cases per compiled batch); got "
+                         f"{args.chunk_size}")  # fmt: skip
+    n_local = jax.local_device_count()
+    if args.devices is not None and not 1 <= args.devices <= n_local:
+        raise ValueError(
+            f"--devices must lie in [1, {n_local}] (the devices JAX sees here); got "
+            f"{args.devices}. On a CPU, start with "
+            "XLA_FLAGS=--xla_force_host_platform_device_count=K for K host devices"
+        )
     from ._montecarlo import report, run_study
     from ._study import load_study
 

@@ -648,7 +648,11 @@ def run_study(
     out = Path(out)
     n_devices = jax.local_device_count() if n_devices is None else int(n_devices)
     if not 1 <= n_devices <= jax.local_device_count():
-        raise ValueError(f"n_devices must lie in [1, {jax.local_device_count()}]")
+        raise ValueError(
+            f"n_devices must lie in [1, {jax.local_device_count()}] (the devices JAX sees here); "
+            f"got {n_devices}. On a CPU, more host devices come from starting Python with "
+            "XLA_FLAGS=--xla_force_host_platform_device_count=K"
+        )
     pid, nproc = jax.process_index(), jax.process_count()
     if pid == 0:
         finished = prepare_output(out, study, resume, force, record)

@@ -117,3 +117,11 @@ def test_simulate_options_are_checked_by_their_names(tmp_path, capsys, no_simula
                                                      option):  # fmt: skip
     assert cli_main(["simulate", "--out", str(tmp_path / "c.nc"), *argv]) == 2
     _one_line_error(capsys, option)
+
+
+def test_montecarlo_options_are_checked_by_their_names(tmp_path, capsys):
+    study = tmp_path / "s.toml"  # never read: the options are checked first
+    assert cli_main(["montecarlo", str(study), "--out", str(tmp_path), "--chunk-size", "0"]) == 2
+    _one_line_error(capsys, "--chunk-size")
+    assert cli_main(["montecarlo", str(study), "--out", str(tmp_path), "--devices", "999"]) == 2
+    _one_line_error(capsys, "--devices", "xla_force_host_platform_device_count")
