@@ -430,7 +430,12 @@ def parse_study(text: str) -> Study:
         if t in raw and not isinstance(raw[t], dict):
             raise ValueError(f"'{t}' must be a table")
 
-    st = raw.get("study", {})
+    if "study" not in raw:  # an empty file would otherwise run a default study unannounced
+        raise ValueError(
+            "the study file has no [study] table (name, cases, seed, ...); every study "
+            "states at least its number of cases, e.g. sweeps/turbulence.toml"
+        )
+    st = raw["study"]
     if not isinstance(st, dict):
         raise ValueError("'study' must be a table")
     for k, v in st.items():

@@ -157,3 +157,9 @@ def test_noise_stream_only_when_a_case_is_noisy():
     assert noisy.terms[-1] == "noise"
     fixed = parse_study(BASE + "\n[noise]\nstd = [1e-4, 1e-4, 1e-4, 0.0]\n")
     assert "noise" in fixed.terms
+
+
+@pytest.mark.parametrize("text", ["", "# only a comment\n", "[simulation]\ndt = 1e-3\n"])
+def test_a_study_without_its_study_table_is_refused(text):
+    with pytest.raises(ValueError, match=r"no \[study\] table"):
+        parse_study(text)
