@@ -201,8 +201,9 @@ def compute_claims(datasets: dict) -> list[dict]:
                 for r, v in vals.items()
             ),
             values=vals,
-            rule="holds if e_c > e_b in both readings, partly in one, otherwise does not hold",
-            verdict=_verdict(n_ok, n),
+            rule="holds if e_c > e_b in both readings, partly in one, otherwise does not hold; "
+            "not testable on a horizon that ends before the first switch",
+            verdict=_verdict(n_ok, n) if T > SWITCH_TIMES[0] else "not testable",
         )
     )
 
