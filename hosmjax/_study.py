@@ -410,9 +410,15 @@ class Study:
 
 
 def load_study(path: str | Path) -> Study:
-    """Read and validate a study file (see the module docstring)."""
-    text = Path(path).read_text()
-    return parse_study(text)
+    """Read and validate a study file (see the module docstring); errors name the file."""
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except UnicodeDecodeError:
+        raise ValueError(f"the study file {path} is not UTF-8 text") from None
+    try:
+        return parse_study(text)
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}") from None
 
 
 def parse_study(text: str) -> Study:

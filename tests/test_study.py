@@ -163,3 +163,14 @@ def test_noise_stream_only_when_a_case_is_noisy():
 def test_a_study_without_its_study_table_is_refused(text):
     with pytest.raises(ValueError, match=r"no \[study\] table"):
         parse_study(text)
+
+
+def test_load_study_names_the_file(tmp_path):
+    bad = tmp_path / "latin1.toml"
+    bad.write_bytes("[study]\nname = \"caf\u00e9\"\n".encode("latin-1"))
+    with pytest.raises(ValueError, match=r"latin1.toml is not UTF-8"):
+        load_study(bad)
+    empty = tmp_path / "empty.toml"
+    empty.write_text("")
+    with pytest.raises(ValueError, match=r"empty.toml: the study file has no \[study\]"):
+        load_study(empty)
