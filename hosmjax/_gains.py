@@ -37,7 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from ._controller import ControllerGains, hurwitz_coefficients, routh_parameters
+from ._controller import ControllerGains, hurwitz_coefficients, poly_from_poles, routh_parameters
 from ._observer import HOSMObserver
 from ._simulation import ClosedLoop
 from ._validation import check_range
@@ -63,12 +63,11 @@ def _log(x) -> Array:
 
 def poles_to_gains(poles: ArrayLike) -> np.ndarray:
     r"""Coefficients $(c_0, \dots, c_{n-1})$, lowest order first, of the monic
-    $\prod_i (s - p_i)$, row by row (complex poles in conjugate pairs)."""
+    $\prod_i (s - p_i)$, row by row (complex poles in conjugate pairs): `poly_from_poles`
+    of every row, as NumPy."""
     p = np.asarray(poles)
-    if p.ndim > 1:
-        return np.stack([poles_to_gains(row) for row in p.reshape(-1, p.shape[-1])]
-                        ).reshape(p.shape)  # fmt: skip
-    return np.real(np.poly(p))[1:][::-1].astype(np.float64)
+    rows = p.reshape(-1, p.shape[-1])
+    return np.stack([np.asarray(poly_from_poles(row)) for row in rows]).reshape(p.shape)
 
 
 def _poles(lam: np.ndarray):

@@ -702,18 +702,17 @@ def tune_gradient(
     last = None  # the gradient at the current design, when it can be reused
     rejected = 0  # consecutive rejected steps
     norm0 = None  # the first gradient's norm
-    w = aggregate_weights(j_cases, tuner.how, tuner.level)
+    w = aggregate_weights(j_cases, tuner.how, tuner.level)  # updated with `j_cases`
     while _budget_left(ev, budget_s, k, steps):
         k += 1
         key, sub = jax.random.split(key)
         which = estimator
         if last is None:
-            w = aggregate_weights(j_cases, tuner.how, tuner.level)
             g, projected, est = estimate(v, sub, w, train, which)
             # a batch simulation of the surrogate (FO) and two of the exact loop (ZO, 2N)
             ev.sims += (estimator != "zeroth") + 2.0 * (estimator != "first")
             if estimator != "zeroth":
-                norm = float(est["norm_first"] if "norm_first" in est else jnp.linalg.norm(g))
+                norm = float(est["norm_first"])
                 norm0 = norm if norm0 is None else norm0
                 if int(est["clipped"]) > explode * ev.n_train or not norm < 1e3 * norm0:
                     which = "zeroth"  # the pathwise derivative exploded: the exact loop's ZO
@@ -748,6 +747,7 @@ def tune_gradient(
             accepted += 1
             if tuner.how != "mean":  # the per-case values that weight the cases' gradients
                 j_cases = case_values(v, train)[0]
+                w = aggregate_weights(j_cases, tuner.how, tuner.level)
                 ev.sims += 1
             if accepted % eval_every == 0:
                 row["valid"] = ev.validate(v, value)
