@@ -84,6 +84,7 @@ from ._montecarlo import (
     run_cases,
     run_study,
     sample_inputs,
+    study_size,
 )
 from ._observer import HOSMObserver, ObserverState
 from ._plots import plot_overview, save_figure
@@ -121,6 +122,7 @@ from ._simulation import (
     plant_step,
     simulate,
     simulate_batch,
+    trajectory_nbytes,
     true_output_derivatives,
     wind_process,
 )
@@ -142,6 +144,7 @@ from ._tuning import (
     held_out_table,
     parse_tuning,
     plot_convergence,
+    prepare_tuning_output,
     projected_direction,
     run_front,
     run_metrics,
@@ -280,6 +283,7 @@ __all__ = [
     "run_metrics",
     "run_scenarios",
     "run_study",
+    "prepare_tuning_output",
     "run_tuning",
     "same_gains",
     "sample_inputs",
@@ -293,9 +297,11 @@ __all__ = [
     "stack_cases",
     "standard_gains",
     "study_batch",
+    "study_size",
     "summary_table",
     "time_derivatives",
     "trajectory_dataset",
+    "trajectory_nbytes",
     "true_output_derivatives",
     "tune_cma",
     "tune_gradient",

@@ -27,6 +27,31 @@ def _check_output_file(path: Path, option: str, suffix: str, force: bool) -> Non
         raise ValueError(f"{option} {str(path)!r} exists; pass --force to overwrite it")
 
 
+MEMORY_SHARE = 0.25
+"""Outputs estimated above this share of the machine's memory need --yes."""
+TIME_LIMIT_S = 3600.0
+"""Monte Carlo studies estimated to take longer than this need --yes."""
+
+
+def _memory_bytes() -> int:
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+
+
+def _gib(n: float) -> str:
+    return f"{n / 2**30:.3g} GiB"
+
+
+def _check_memory(need: float, what: str, advice: str, yes: bool) -> None:
+    """Refuse, unless `yes`, work whose outputs are estimated at `need` bytes, more than
+    `MEMORY_SHARE` of this machine's memory."""
+    have = _memory_bytes()
+    if need > MEMORY_SHARE * have and not yes:
+        raise ValueError(
+            f"{what} needs about {_gib(need)} of memory, more than {MEMORY_SHARE:.0%} of "
+            f"this machine's {_gib(have)}; {advice}, or pass --yes to run it anyway"
+        )
+
+
 def _cmd_simulate(args) -> int:
     # the options by the names the user typed (the library would name its own fields)
     if not args.duration > 0:
@@ -46,7 +71,8 @@ def _cmd_simulate(args) -> int:
         _check_output_file(plot_stem.with_suffix(ext), "--plot", ext, args.force)
     from ._dataset import write_dataset
     from ._plots import plot_overview, save_figure
-    from ._scenarios import SCENARIO_TITLES, paper_config, paper_loop, run_scenarios
+    from ._scenarios import SCENARIO_TITLES, paper_case, paper_config, paper_loop, run_scenarios
+    from ._simulation import trajectory_nbytes
 
     loop = paper_loop(
         discretization=args.discretization,
@@ -58,6 +84,11 @@ def _cmd_simulate(args) -> int:
 
         loop = load_gains(args.gains).apply(loop)
     config = paper_config(duration=args.duration, dt=args.dt, log_every=args.log_every)
+    # the logged trajectory, held about three times (result, dataset, file encoding)
+    need = 3 * trajectory_nbytes(loop, paper_case(args.scenario, reading=args.reading), config)
+    _check_memory(need, f"logging {config.n_logs} samples (--duration {args.duration:g} s, "
+                  f"--dt {args.dt:g} s, --log-every {args.log_every})",
+                  "raise --log-every or shorten --duration", args.yes)  # fmt: skip
     t0 = time.perf_counter()
     _, ds = run_scenarios(
         [(args.scenario, args.reading)], loop=loop, config=config, noise_std=args.noise
@@ -109,10 +140,17 @@ def _cmd_montecarlo(args) -> int:
             f"{args.devices}. On a CPU, start with "
             "XLA_FLAGS=--xla_force_host_platform_device_count=K for K host devices"
         )
-    from ._montecarlo import report, run_study
+    from ._montecarlo import report, run_study, study_size
     from ._study import load_study
 
     study = load_study(args.study)
+    size = study_size(study, args.chunk_size)
+    # the merge holds the chunks and the merged results
+    _check_memory(3 * (size["results_bytes"] + size["traces_bytes"]),
+                  f"the study ({size['cases']} cases)", "lower study.cases or the grid",
+                  args.yes)  # fmt: skip
+    print(f"{size['cases']} cases in {size['chunks']} chunks, {size['case_steps']:.3g} "
+          f"case-steps; results about {size['results_bytes'] / 2**20:.3g} MiB")  # fmt: skip
     t0 = time.perf_counter()
     ds = run_study(
         study,
@@ -123,6 +161,7 @@ def _cmd_montecarlo(args) -> int:
         n_devices=args.devices,
         progress=not args.no_progress,
         gains=args.gains,
+        time_limit_s=None if args.yes else TIME_LIMIT_S,
     )
     if ds is None:  # not process 0 of a multi-host run
         return 0
@@ -153,7 +192,8 @@ def _cmd_tune(args) -> int:
         raise ValueError(f"--steps must be >= 1 (gradient iterations); got {args.steps}")
     if args.budget is not None and not args.budget > 0:
         raise ValueError(f"--budget must be > 0 seconds per method; got {args.budget}")
-    overrides = dict(steps=args.steps, budget_s=args.budget, methods=args.methods)
+    overrides = dict(steps=args.steps, budget_s=args.budget, methods=args.methods,
+                     resume=args.resume, force=args.force)  # fmt: skip
     t0 = time.perf_counter()
     if args.front:
         run_front(args.study, args.out, ratios=args.ratios, **overrides)
@@ -243,6 +283,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--noise", type=float, default=None, help="measurement noise std [m, rad] (default none)"
     )
     s.add_argument("--gains", default=None, help="gains JSON written by `hosmjax tune`")
+    s.add_argument("--yes", action="store_true",
+                   help="run even when the log would need over a quarter of the memory")
     s.set_defaults(func=_cmd_simulate)
 
     t = sub.add_parser(
@@ -261,6 +303,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="trade-off front: tune at each budget of tuning.front_ratios")  # fmt: skip
     t.add_argument("--ratios", type=float, nargs="+", default=None,
                    help="chattering budgets of --front (times the paper's)")  # fmt: skip
+    t.add_argument("--resume", action="store_true",
+                   help="continue an interrupted run in --out from its checkpoints")
+    t.add_argument("--force", action="store_true", help="discard a tuning run in --out")
     t.set_defaults(func=_cmd_tune)
 
     f = sub.add_parser("figures", help="reproduce the paper's section V figures")
@@ -278,6 +323,9 @@ def build_parser() -> argparse.ArgumentParser:
     mc.add_argument("--devices", type=int, default=None, help="local devices (default all)")
     mc.add_argument("--no-progress", action="store_true", help="no progress bar")
     mc.add_argument("--no-plots", action="store_true", help="print the table only")
+    mc.add_argument("--yes", action="store_true",
+                    help="run a study estimated at over an hour (calibrated on its first "
+                    "chunks) or over a quarter of the memory")  # fmt: skip
     mc.add_argument(
         "--gains",
         default=None,
@@ -308,7 +356,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     r = sub.add_parser("report", help="summarise a Monte Carlo study directory")
     r.add_argument("dir", help="output directory of `hosmjax montecarlo`")
-    r.add_argument("--map", nargs=2, metavar=("X", "Y"), help="inputs of the failure map")
+    r.add_argument("--map", nargs=2, metavar=("X", "Y"),
+                   help="inputs of the failure map (NAME, or NAME[i] for component i of a "
+                   "vector input)")  # fmt: skip
     r.add_argument("--no-plots", action="store_true", help="print the table only")
     r.set_defaults(func=_cmd_report)
     for command in sub.choices.values():  # every help text shows its default
@@ -318,7 +368,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 _RESUME_HINTS = {
     "montecarlo": "every finished chunk is kept; continue with the same command and --resume",
-    "tune": "every finished method left its gains_METHOD.json and history_METHOD.json in --out",
+    "tune": "every method's last iteration is kept in --out; continue with the same command "
+    "and --resume",
     "simulate": "nothing was written",
 }
 

@@ -372,7 +372,12 @@ def _from_poles(where, name, value, n) -> np.ndarray:
             raise ValueError(f"{where}.{name}: a pole is a number or an [re, im] pair; got {p!r}")
     if len(poles) != n:
         raise ValueError(f"{where}.{name} must have {n} poles; got {len(poles)}")
-    check_range(f"real part of {where}.{name}", [p.real for p in poles], high=0.0)
+    try:
+        check_range(f"real part of {where}.{name}", [p.real for p in poles], high=0.0)
+    except ValueError as exc:
+        raise ValueError(f"{exc} (the poles themselves, negative for a stable loop; a study "
+                         "file's controller.position_pole and yaw_pole are their speeds, "
+                         "positive)") from None  # fmt: skip
     return poles_to_gains(np.asarray(poles))
 
 

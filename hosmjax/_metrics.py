@@ -10,7 +10,8 @@ $T_s$:
   `tracking_peak[o]` $= \max_{k\in W} |e_{k,o}|$ per output $o \in (x_0, y_0, z_0, \psi)$;
   `tracking_rms_position` $= \sqrt{\frac{1}{|W|}\sum_{k\in W} \|e_{k,xyz}\|^2}$;
 - `settling_time` $= t_{k^*} + dt$ with $k^*$ the last instant where
-  $\max_{xyz} |e_k| >$ `settling_band` (0 if never; `inf` for a failed case);
+  $\max_{xyz} |e_k| >$ `settling_band` (0 if never; `inf` if still outside the band at the
+  last instant, a case that does not settle within the horizon, and for a failed case);
 - `estimation_rms[o, j]` $= \mathrm{RMS}_{k \in W_d} (\hat y^{(j)}_o - y^{(j)}_o)$ for orders
   $j = 0..3$ (yaw: $j \le 1$, NaN above) and `disturbance_rms[o]`
   $= \mathrm{RMS}_{k\in W_d} (\hat\xi_o - \xi_{d,o})$, on the decimated instants
@@ -44,6 +45,7 @@ from jaxtyping import Array, Bool, Float
 from ._gains import describe_gains
 from ._model import OUTPUT_NAMES
 from ._simulation import STATUS_NAMES
+from ._turbulence import KNOT, W20_KNOTS
 
 
 def decimated_steps(n_logs: int, every: int) -> np.ndarray:
@@ -164,13 +166,14 @@ class MetricsAccumulator(eqx.Module):
             sum_dist2=self.sum_dist2 + w * d_dist,
         )
 
-    def finalize(self, status, fail_time, dt: float) -> dict[str, Array]:
-        """The per-case metrics (see the module docstring)."""
+    def finalize(self, status, fail_time, dt: float, duration: float) -> dict[str, Array]:
+        """The per-case metrics (see the module docstring) of a horizon of `duration` s."""
         nw = jnp.where(self.n_window > 0, self.n_window, jnp.nan)
         nf = jnp.where(self.n_full > 0, self.n_full, jnp.nan)
         est = jnp.sqrt(self.sum_est2 / nf)
         est = est.at[3, 2:].set(jnp.nan)
         settle = jnp.where(jnp.isfinite(self.last_exceed), self.last_exceed + dt, 0.0)
+        settle = jnp.where(settle > duration - 0.5 * dt, jnp.inf, settle)  # never settled
         failed = status != 0
         return {
             "status": status,
@@ -208,6 +211,12 @@ METRIC_UNITS = {
     "disturbance_rms": "m/s^4, rad/s^2", "peak_tilt": "rad", "rotor_force_max": "N",
     "rotor_force_min": "N", "rotor_force_tv": "N",
 }  # fmt: skip
+SCALAR_UNITS = {
+    "tracking_rms_position": "m", "tracking_peak_position": "m", "settling_time": "s",
+    "peak_tilt": "rad", "rotor_force_tv_total": "N", "rotor_force_max_all": "N",
+    "estimation_rms_position": "m", "disturbance_rms_position": "m/s^4",
+}  # fmt: skip
+"""The units of `scalar_metrics`."""
 
 
 # --------------------------------------------------------------------------------------
@@ -250,7 +259,9 @@ PERCENTILES = (5, 25, 50, 75, 95, 99)
 
 def summary_table(ds, percentiles=PERCENTILES) -> str:
     """A text table: failure rate with its 95% Wilson interval, counts per status, and the
-    percentiles of the scalar metrics over the cases that did not fail."""
+    percentiles of the scalar metrics over the cases that did not fail (NaN values, an
+    empty window, left out; infinite ones, a case that never settled, kept: a percentile
+    among them reads `inf`, and their count is stated)."""
     status = ds.status.values
     n = status.size
     nf = int(np.sum(status != 0))
@@ -266,18 +277,26 @@ def summary_table(ds, percentiles=PERCENTILES) -> str:
         lines.insert(1, f"gains: tuned, from {ds.attrs.get('gains_source') or '?'}: "
                         f"{describe_gains(json.loads(ds.attrs['gains']))}")  # fmt: skip
     ok = status == 0
-    head = f"{'metric (ok cases)':<26}" + "".join(f"{'p' + str(p):>11}" for p in percentiles)
+    head = f"{'metric (ok cases) [unit]':<34}" + "".join(f"{'p' + str(p):>11}" for p in percentiles)
     lines += ["", head + f"{'max':>11}", "-" * len(head + " " * 11)]
+    notes = []
     for name, values in scalar_metrics(ds).items():
         v = values[ok]
-        v = v[np.isfinite(v)]
+        v = v[~np.isnan(v)]
         if v.size == 0:
             cells = "".join(f"{'-':>11}" for _ in (*percentiles, 0))
         else:
-            cells = "".join(f"{x:>11.4g}" for x in np.percentile(v, percentiles)) + (
-                f"{v.max():>11.4g}"
-            )
-        lines.append(f"{name:<26}" + cells)
+            # linear interpolation between two infinite values gives NaN: the value is inf
+            with np.errstate(invalid="ignore"):
+                q = np.percentile(v, percentiles)
+            q = np.where(np.isnan(q), np.inf, q)
+            cells = "".join(f"{x:>11.4g}" for x in q) + f"{v.max():>11.4g}"
+        if np.any(np.isinf(v)):
+            notes.append(f"{name}: {int(np.sum(np.isinf(v)))} of {v.size} ok cases inf"
+                         + (" (not settled within the horizon)" if name == "settling_time"
+                            else ""))  # fmt: skip
+        lines.append(f"{name + ' [' + SCALAR_UNITS[name] + ']':<34}" + cells)
+    lines += notes
     if "grid_point" in ds and np.unique(ds.grid_point.values).size > 1:
         lines += ["", "failure rate per grid point:"]
         grid_vars = [str(v) for v in ds.attrs.get("grid_quantities", "").split(",") if v]
@@ -286,14 +305,19 @@ def summary_table(ds, percentiles=PERCENTILES) -> str:
             k, m = int(np.sum(status[sel] != 0)), int(np.sum(sel))
             a, b = wilson_interval(k, m)
             label = ", ".join(
-                f"{g}={_fmt(ds[g].values[sel][0])}" for g in grid_vars if g in ds
+                f"{g}={_fmt(ds[g].values[sel][0], g)}" for g in grid_vars if g in ds
             )
             lines.append(f"  point {int(p)} ({label}): {k}/{m}  CI [{a:.3f}, {b:.3f}]")
     return "\n".join(lines)
 
 
-def _fmt(v):
+def _fmt(v, name: str = ""):
+    """A grid value for a label: a turbulence intensity by its name where it is one."""
     v = np.asarray(v)
+    if name == "disturbance.turbulence.intensity" and v.ndim == 0:
+        for level, knots in W20_KNOTS.items():
+            if np.isclose(float(v), knots * KNOT, rtol=1e-12):
+                return f"{level} (W20 {float(v):.4g} m/s)"
     if v.dtype.kind in "fc":
         return np.array2string(v, precision=4) if v.ndim else f"{float(v):g}"
     return str(v)
@@ -312,13 +336,15 @@ def plot_distributions(ds):
     fig, axes = plt.subplots(2, n, figsize=(2.6 * n, 5), constrained_layout=True)
     for j, (name, values) in enumerate(metrics.items()):
         v = values[ok]
+        v = v[~np.isnan(v)]
+        n_all = v.size  # the CDF of the infinite values (never settled) stays below 1
         v = np.sort(v[np.isfinite(v)])
         ax_h, ax_c = axes[0, j], axes[1, j]
         if v.size:
             ax_h.hist(v, bins=min(50, max(5, v.size // 5)))
-            ax_c.plot(v, np.arange(1, v.size + 1) / v.size, lw=1)
+            ax_c.plot(v, np.arange(1, v.size + 1) / n_all, lw=1)
         ax_h.set_title(name, fontsize=8)
-        ax_c.set_xlabel(ds.attrs.get(f"units_{name}", ""), fontsize=8)
+        ax_c.set_xlabel(f"[{SCALAR_UNITS[name]}]", fontsize=8)
         ax_c.set_ylim(0, 1)
     axes[0, 0].set_ylabel("cases")
     axes[1, 0].set_ylabel("CDF")
@@ -334,10 +360,11 @@ def plot_error_bands(traces, percentiles=(5, 25, 50, 75, 95)):
     q = np.nanpercentile(e, percentiles, axis=0)
     fig, ax = plt.subplots(figsize=(7, 3.5), constrained_layout=True)
     half = len(percentiles) // 2
-    for i in range(half):
-        ax.fill_between(t, q[i], q[-1 - i], alpha=0.25, color="C0", lw=0,
+    for i in range(half):  # the outer band lightest, each inner one darker
+        shade = plt.cm.Blues(0.25 + 0.45 * (i + 1) / half)
+        ax.fill_between(t, q[i], q[-1 - i], color=shade, lw=0,
                         label=f"p{percentiles[i]}-p{percentiles[-1 - i]}")  # fmt: skip
-    ax.plot(t, q[half], color="C0", lw=1.2, label=f"p{percentiles[half]}")
+    ax.plot(t, q[half], color="navy", lw=1.2, label=f"p{percentiles[half]}")
     ax.set_yscale("log")
     ax.set_xlabel("t [s]")
     ax.set_ylabel(r"$\|e_{xyz}\|$ [m]")

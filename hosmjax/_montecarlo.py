@@ -314,7 +314,7 @@ def case_metrics(
     c0 = (initial_state(loop, case, process), MetricsAccumulator.zeros())
     steps = jnp.asarray(decimated_steps(config.n_logs, every))
     (final, acc), trace = jax.lax.scan(block, c0, (jnp.arange(config.n_logs), steps))
-    return acc.finalize(final.status, final.fail_time, config.dt), trace
+    return acc.finalize(final.status, final.fail_time, config.dt, config.duration), trace
 
 
 def _pole_gains(p, q):
@@ -494,6 +494,36 @@ def plan_chunks(study: Study, chunk_size: int) -> list[tuple[int, int]]:
     return out
 
 
+def _group_steps(study: Study) -> list[int]:
+    """The control periods of a case of each compiled group."""
+    return [group_config(g).n_steps for g in study.groups()]
+
+
+def study_size(study: Study, chunk_size: int = 256) -> dict:
+    """The size of `study` from its counts alone (nothing is planned or run): `cases`,
+    `chunks` (of `chunk_size`), `case_steps` (control periods summed over the cases),
+    `results_bytes` (the merged ``results.nc`` in memory: one float64 per input and metric
+    value of each case) and `traces_bytes` (the logged tracking errors of `study.log_cases`
+    cases)."""
+    per = study.cases_per_group
+    steps = _group_steps(study)
+    dims = lambda ds: int(np.prod([len(COORDS[d]) for d in ds]))  # noqa: E731
+    values = (
+        sum(dims(d) for d in METRIC_DIMS.values())
+        + sum(dims(BY_NAME[n].dims) for n in study.dynamic_names)
+        + len(study.static_names) + 2  # the static inputs, the case index and grid point
+    )  # fmt: skip
+    logs = [group_config(g).n_logs for g in study.groups()]
+    log_cases = min(study.log_cases, study.n_cases)
+    return dict(
+        cases=study.n_cases,
+        chunks=study.n_static_points * -(-per // chunk_size),
+        case_steps=per * sum(steps),
+        results_bytes=8 * values * study.n_cases,
+        traces_bytes=8 * 4 * log_cases * max(logs),
+    )
+
+
 def _missing(start: int, stop: int, done: list[tuple[int, int]]) -> list[tuple[int, int]]:
     """Sub-ranges of `[start, stop)` not covered by `done`."""
     covered = np.zeros(stop - start, bool)
@@ -620,9 +650,15 @@ def run_study(
     progress: bool = False,
     wait_timeout: float = 24 * 3600.0,
     gains=None,
+    time_limit_s: float | None = None,
 ) -> xr.Dataset | None:
     """Run (or resume) a study into the directory `out`; returns the merged dataset (on
     process 0; None on the other processes of a multi-host run).
+
+    `time_limit_s`: a guard on long studies. The time per case-step is calibrated on the
+    second chunk this call runs (the first one compiles); if the chunks left would take
+    longer than `time_limit_s`, ValueError says how long, after that chunk's file is
+    written (nothing finished is lost: resume without the limit to go on).
 
     Chunks of `chunk_size` cases are sharded over `n_devices` local devices (default all);
     under `jax.distributed`, chunk $c$ of the plan goes to process $c \\bmod N$.
@@ -672,7 +708,12 @@ def run_study(
     todo = [m for a, b in mine for m in _missing(a, b, done)]
     n_done_mine = sum(b - a for a, b in mine) - sum(b - a for a, b in todo)
     bar = _progress(progress and pid == 0, sum(b - a for a, b in mine), n_done_mine)
-    for a, b in todo:
+    steps = _group_steps(study)
+    case_steps = lambda a, b: (b - a) * steps[a // study.cases_per_group]  # noqa: E731
+    for c, (a, b) in enumerate(todo):
+        t_chunk = time.perf_counter()
+        if bar is not None and (c == 0 or a % study.cases_per_group == 0):
+            bar.set_postfix_str("compiling the chunk program")  # a new compiled group
         idx = np.arange(a, b)
         inputs, metrics, trace = run_cases(study, idx, chunk_size, n_devices, gains=record)
         if a < study.log_cases:
@@ -682,13 +723,34 @@ def run_study(
         cds = chunk_dataset(study, idx, inputs, metrics, gains=record)
         write_dataset(cds, chunk_dir / f"cases_{a:08d}_{b:08d}.nc")
         if bar is not None:
+            bar.set_postfix_str("")
             bar.update(b - a)
+        if time_limit_s is not None and c == 1 and len(todo) > 2:
+            rate = case_steps(a, b) / (time.perf_counter() - t_chunk)
+            left = sum(case_steps(a_, b_) for a_, b_ in todo[2:]) / rate
+            if left > time_limit_s:
+                if bar is not None:
+                    bar.close()
+                raise ValueError(
+                    f"the study would take about {_duration(left)} more at the "
+                    f"{rate:.3g} case-steps/s of its chunks so far, over the limit of "
+                    f"{_duration(time_limit_s)}; the finished chunks are kept in {out}: "
+                    "continue with --resume --yes, or make the study smaller"
+                )
     if bar is not None:
         bar.close()
     if pid != 0:
         return None
     _wait_for(lambda: not _uncovered(study, _done_ranges(chunk_dir)), wait_timeout)
     return merge_chunks(out)
+
+
+def _duration(seconds: float) -> str:
+    """`seconds` in the largest unit that keeps a number above one (s, min, h, days)."""
+    for unit, size in (("days", 86400.0), ("h", 3600.0), ("min", 60.0)):
+        if seconds >= size:
+            return f"{seconds / size:.3g} {unit}"
+    return f"{seconds:.3g} s"
 
 
 def _progress(enabled: bool, total: int, initial: int):
@@ -766,12 +828,31 @@ def read_traces(out: str | os.PathLike) -> xr.Dataset | None:
     return xr.concat(_open_all(paths), dim="case").sortby("case") if paths else None
 
 
+def map_input(ds: xr.Dataset, spec: str) -> tuple[str, int]:
+    """An input of a failure map, `NAME` or `NAME[i]` (component `i` of a vector input),
+    checked against the dataset: returns the name and the component."""
+    m = re.fullmatch(r"(.+?)\[(\d+)\]", spec)
+    name, i = (m.group(1), int(m.group(2))) if m else (spec, 0)
+    inputs = [str(v) for v in ds.data_vars if ds[v].attrs.get("role") in ("input", "static input")]
+    if name not in inputs:
+        raise ValueError(f"failure map input {name!r} is not an input of the study; its inputs: "
+                         f"{', '.join(inputs)}")  # fmt: skip
+    n = int(np.prod(ds[name].shape[1:]))
+    if not 0 <= i < n or (m and n == 1):
+        raise ValueError(f"failure map input {spec!r}: {name} has "
+                         + (f"components [0] to [{n - 1}]" if n > 1 else "no components"))
+    return name, i
+
+
 def report(
     out: str | os.PathLike, *, plots: bool = True, failure_map: tuple[str, str] | None = None
 ) -> tuple[str, list[str]]:
     """The summary table of a study directory and, with `plots`, its figures under
     ``OUT/report/``: metric histograms and CDFs, tracking-error percentile bands of the
-    logged cases, and a failure map over two inputs (default: the first two varying ones)."""
+    logged cases, and a failure map over two inputs (default: the first two varying ones;
+    `NAME[i]` selects component `i` of a vector input, `map_input`), written as
+    ``failure_map_X_Y`` so that maps over other inputs do not replace it. A study directory
+    that cannot be written still gives its table, with a note instead of the plots."""
     from ._metrics import plot_distributions, plot_error_bands, plot_failure_map, summary_table
     from ._plots import plt, save_figure
 
@@ -780,9 +861,16 @@ def report(
     if ds.attrs.get("partial"):
         table = f"(partial: {ds.case.size} of {ds.attrs.get('n_cases', '?')} cases)\n" + table
     paths: list[str] = []
+    varying = [v for v in ds.attrs.get("varying_inputs", "").split(",") if v and v in ds]
+    if failure_map is None and len(varying) >= 2:
+        failure_map = (varying[0], varying[1])
+    axes = None if failure_map is None else [map_input(ds, spec) for spec in failure_map]
     if not plots:
         return table, paths
     rdir = Path(out) / "report"
+    target = rdir if rdir.exists() else Path(out)
+    if not os.access(target, os.W_OK):
+        return table + f"\n(no plots: {target} is not writable; --no-plots skips them)", paths
     rdir.mkdir(exist_ok=True)
     fig = plot_distributions(ds)
     paths += save_figure(fig, str(rdir / "distributions"))
@@ -792,15 +880,13 @@ def report(
         fig = plot_error_bands(tr)
         paths += save_figure(fig, str(rdir / "error_bands"))
         plt.close(fig)
-    varying = [v for v in ds.attrs.get("varying_inputs", "").split(",") if v and v in ds]
-    if failure_map is None and len(varying) >= 2:
-        failure_map = (varying[0], varying[1])
-    if failure_map is not None:
-        for name in failure_map:
-            if name not in ds:
-                raise ValueError(f"failure map input {name!r} is not a variable of the dataset")
-        fig = plot_failure_map(ds, *failure_map)
-        paths += save_figure(fig, str(rdir / "failure_map"))
+    if axes is not None:
+        (x, xi), (y, yi) = axes
+        fig = plot_failure_map(ds, x, y, xi, yi)
+        stem = "failure_map_" + "_".join(
+            re.sub(r"[^A-Za-z0-9]+", "-", s).strip("-") for s in failure_map
+        )
+        paths += save_figure(fig, str(rdir / stem))
         plt.close(fig)
     return table, paths
 

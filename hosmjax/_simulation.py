@@ -692,6 +692,13 @@ def simulate(loop: ClosedLoop, case: Case, config: SimulationConfig) -> Simulati
     )
 
 
+def trajectory_nbytes(loop: ClosedLoop, case: Case, config: SimulationConfig) -> int:
+    """The bytes of the trajectory `simulate` logs for `case`, from its shapes alone (traced,
+    not run)."""
+    shapes = eqx.filter_eval_shape(simulate, loop, case, config).trajectory
+    return sum(math.prod(a.shape) * a.dtype.itemsize for a in jax.tree_util.tree_leaves(shapes))
+
+
 def _vmapped_simulate(loop, cases, config, loop_axis):
     return jax.vmap(simulate, in_axes=(loop_axis, 0, None))(loop, cases, config)
 

@@ -30,7 +30,8 @@ Tables and keys (see `QUANTITIES` for shapes, defaults and ranges)::
     [loop]         discretization, derivative_source, inner_state,
                    compensate_disturbance                                     (static)
                    filter_time_constant, lipschitz, tilt_limit, divergence_bound
-    [controller]   position_pole, yaw_pole: gains of (s + p)^4 and (s + q)^2
+    [controller]   position_pole, yaw_pole: gains of (s + p)^4 and (s + q)^2, the speeds
+                   p, q > 0 of the poles at -p, -q (a gains file lists the poles, negative)
     [plant]        m, Ix, Iy, Iz, d, C           the true plant (paper values by default)
     [nominal]      m, Ix, Iy, Iz, d, C           the controller's model (paper values)
     [disturbance.sinusoid]    amplitude, frequency, phase, switch_time (6 each), reading
@@ -220,6 +221,11 @@ def _w20(value, name):
     return value
 
 
+_POLE_HINT = (" (the speed p > 0 of the poles at -p; a gains file lists the poles themselves, "
+              "negative)")  # fmt: skip
+_HINTS = {"controller.position_pole": _POLE_HINT, "controller.yaw_pole": _POLE_HINT}
+
+
 def _fixed_value(q: Quantity, value, where: str):
     """A fixed value of `q`, converted and checked; `where` names the key in messages."""
     if q.name == "disturbance.turbulence.intensity":
@@ -245,7 +251,8 @@ def _fixed_value(q: Quantity, value, where: str):
             f"{where} must be a number or have shape {q.shape}; got shape {arr.shape}"
         ) from None
     if not q.in_range(arr):
-        raise ValueError(f"{where} must lie in {q.range_text()}; got {arr.ravel().tolist()}")
+        raise ValueError(f"{where} must lie in {q.range_text()}; got {arr.ravel().tolist()}"
+                         + _HINTS.get(q.name, ""))  # fmt: skip
     return int(value) if q.kind == "int" else arr
 
 

@@ -73,8 +73,12 @@ step is kept, and one step's intermediates at a time; `segment` also remateriali
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
+import os
+import pickle
+import shutil
 import time
 import tomllib
 from collections.abc import Callable
@@ -92,7 +96,7 @@ from jaxtyping import Array, Float
 from ._compile import backend_compiler_options
 from ._differentiator import SMOOTHING_MODES
 from ._gains import TUNABLE, TunableGains, save_gains, tune_mask
-from ._montecarlo import build_case, group_config, sample_inputs
+from ._montecarlo import build_case, group_config, sample_inputs, study_differences
 from ._simulation import (
     STATUS_OK,
     Case,
@@ -522,22 +526,91 @@ def projected_direction(grad, chattering_grad, chattering, w: ObjectiveWeights,
 # --------------------------------------------------------------------------------------
 # Optimisers
 # --------------------------------------------------------------------------------------
+# The programs of the optimisers, at module level so that a second tuning run of the same
+# shapes reuses their compilation: the gains are the flat vector `v` of the tuned leaves,
+# laid out as in `template` (the tuned part of `eqx.partition`), combined with `frozen`.
+def _combine(template, frozen, v) -> TunableGains:
+    return eqx.combine(jax.flatten_util.ravel_pytree(template)[1](v), frozen)
+
+
+def _exact_program(tuner, template, frozen, v, cases):
+    return tuner.exact_loss(_combine(template, frozen, v), cases)
+
+
+def _population_program(tuner, template, frozen, rows, cases):
+    p, n = rows.shape[0], _n(cases)
+    designs = jax.vmap(lambda r: _combine(template, frozen, r))(jnp.repeat(rows, n, axis=0))
+    j, tv = tuner.exact_objectives(designs, _tile(cases, p))
+    return _finite(jax.vmap(tuner.batch)(j.reshape(p, n), tv.reshape(p, n)))
+
+
+def _estimate_program(tuner, template, frozen, v, key, w, cases, which, sigma, clip, margin):
+    unravel = jax.flatten_util.ravel_pytree(template)[1]
+    est = estimate_gradient(tuner, v, unravel, frozen, cases, key, estimator=which,
+                            sigma=sigma, weights=w, clip=clip)  # fmt: skip
+    g, projected = projected_direction(est["grad"], est["chattering_grad"], est["chattering"],
+                                       tuner.weights, margin)  # fmt: skip
+    return g, projected, est
+
+
+def _linesearch_value(v, cases, inv, tuner, template, frozen):
+    """The line search's value: the exact training objective over its starting value."""
+    return tuner.exact_loss(_combine(template, frozen, v), cases) * inv
+
+
+def _update_program(opt, tuner, template, frozen, v, state, g, value, cases, inv):
+    # The optimiser sees the objective over its starting value (`inv` = 1 / J_0): its steps
+    # are then free of the objective's units, as the log-gain coordinates are. optax mixes
+    # its int32 counters with floats: standard promotion there even when the caller runs
+    # with jax_numpy_dtype_promotion="strict".
+    with jax.numpy_dtype_promotion("standard"):
+        step, state = opt.update(g * inv, state, v, value=value * inv, grad=g * inv,
+                                 value_fn=_linesearch_value, cases=cases, inv=inv, tuner=tuner,
+                                 template=template, frozen=frozen)  # fmt: skip
+    ls = state[-1]
+    return v + step, state, ls.value / inv, ls.info.num_linesearch_steps, ls.learning_rate
+
+
+def _case_values_program(tuner, template, frozen, v, cases):
+    j, tv = tuner.exact_objectives(_combine(template, frozen, v), cases, batched=False)
+    return j, tuner.batch(j, tv)
+
+
+@functools.cache
+def _compiled(program):
+    return eqx.filter_jit(program, compiler_options=backend_compiler_options())
+
+
+@functools.cache
+def _step_rule(step_size, max_backtracking, max_step_scale, direction=None):
+    """The optax chain of `tune_gradient` (one object per setting: its programs compile once)."""
+    direction = optax.normalize_by_update_norm(-step_size) if direction is None else direction
+    return optax.chain(
+        direction,
+        optax.scale_by_backtracking_linesearch(
+            max_backtracking_steps=max_backtracking, decrease_factor=0.5, increase_factor=2.0,
+            max_learning_rate=max_step_scale,
+        ),
+    )  # fmt: skip
+
+
 class _Evaluator:
     """Exact-loop evaluations of candidate designs (compiled once per batch shape) and the
     bookkeeping shared by the three methods: the training and validation batches, the best
     validated candidate, the wall clock and the history."""
 
-    def __init__(self, tuner, gains, mask, train, valid, callback):
+    def __init__(self, tuner, gains, mask, train, valid, callback, checkpoint=None,
+                 method=""):  # fmt: skip
         self.t0 = time.perf_counter()
+        self.checkpoint = None if checkpoint is None else Path(checkpoint)
+        self.method = method
+        self.finished = False  # a restored run that had already finished
         self.tuner = tuner
-        params, self.frozen = eqx.partition(gains, mask)
-        self.flat0, self.unravel = jax.flatten_util.ravel_pytree(params)
+        self.template, self.frozen = eqx.partition(gains, mask)
+        self.flat0, self.unravel = jax.flatten_util.ravel_pytree(self.template)
         self.train, self.valid = train, valid
         self.n_train = _n(train)
         self.callback = callback
-        opts = backend_compiler_options()
-        self._exact = eqx.filter_jit(self._exact_fn, compiler_options=opts)
-        self._population = eqx.filter_jit(self._population_fn, compiler_options=opts)
         self.history: list[dict] = []
         self.sims = 0.0
         self.best = None
@@ -552,24 +625,19 @@ class _Evaluator:
     def gains(self, v) -> TunableGains:
         return eqx.combine(self.unravel(jnp.asarray(v)), self.frozen)
 
-    def _exact_fn(self, v, cases):
-        return self.tuner.exact_loss(self.gains(v), cases)
-
-    def _population_fn(self, rows, cases):
-        p, n = rows.shape[0], _n(cases)
-        designs = jax.vmap(self.gains)(jnp.repeat(rows, n, axis=0))
-        j, tv = self.tuner.exact_objectives(designs, _tile(cases, p))
-        return _finite(jax.vmap(self.tuner.batch)(j.reshape(p, n), tv.reshape(p, n)))
+    def run(self, program, *args):
+        """`program(tuner, template, frozen, *args)`, compiled once per shape."""
+        return _compiled(program)(self.tuner, self.template, self.frozen, *args)
 
     def exact(self, v, valid=False) -> float:
         cases = self.valid if valid else self.train
         self.sims += _n(cases) / self.n_train
-        return float(self._exact(jnp.asarray(v), cases))
+        return float(self.run(_exact_program, jnp.asarray(v), cases))
 
     def population(self, rows) -> np.ndarray:
         rows = np.asarray(rows, np.float64)
         self.sims += rows.shape[0]
-        return np.asarray(self._population(jnp.asarray(rows), self.train))
+        return np.asarray(self.run(_population_program, jnp.asarray(rows), self.train))
 
     def wall(self) -> float:
         return time.perf_counter() - self.t0
@@ -592,8 +660,44 @@ class _Evaluator:
     def result(self) -> TunableGains:
         return self.gains(self.best[1])
 
+    def save(self, state: dict) -> None:
+        """Write the method's loop `state` (host values) with the evaluator's own (history,
+        simulations, best validated candidate, wall time) to the checkpoint file, atomically
+        (a temporary file renamed over it): an interruption leaves the last one whole."""
+        if self.checkpoint is None:
+            return
+        data = dict(method=self.method, tuned=int(self.flat0.size), n_train=self.n_train,
+                    history=self.history, sims=self.sims, best=self.best, wall=self.wall(),
+                    finished=self.finished, state=state)  # fmt: skip
+        self.checkpoint.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self.checkpoint.with_name(self.checkpoint.name + ".partial")
+        with open(tmp, "wb") as f:
+            pickle.dump(data, f, protocol=pickle.HIGHEST_PROTOCOL)
+        os.replace(tmp, self.checkpoint)
+
+    def restore(self) -> dict | None:
+        """The loop state of an existing checkpoint file (None if there is none), with the
+        evaluator's state restored and the wall clock continued from the saved time."""
+        if self.checkpoint is None or not self.checkpoint.exists():
+            return None
+        with open(self.checkpoint, "rb") as f:
+            data = pickle.load(f)
+        theirs = (data.get("method"), data.get("tuned"), data.get("n_train"))
+        ours = (self.method, int(self.flat0.size), self.n_train)
+        if theirs != ours:
+            raise ValueError(
+                f"the checkpoint {self.checkpoint} is of another run (method, tuned gains, "
+                f"training cases {theirs}; this run: {ours}); remove it to start over"
+            )
+        self.history, self.sims, self.best = data["history"], data["sims"], data["best"]
+        self.finished = data["finished"]
+        self.t0 = time.perf_counter() - data["wall"]
+        return data["state"]
+
 
 def _budget_left(ev: _Evaluator, budget_s, iterations, max_iterations) -> bool:
+    if ev.finished:
+        return False
     if max_iterations is not None and iterations >= max_iterations:
         return False
     return iterations == 0 or budget_s is None or ev.wall() < budget_s
@@ -627,6 +731,7 @@ def tune_gradient(
     eval_every: int = 1,
     seed: int = 0,
     callback: Callable[[dict], None] | None = None,
+    checkpoint: str | Path | None = None,
 ) -> tuple[TunableGains, list[dict]]:
     """Gradient tuning with exact-loop acceptance (module docstring). Each iteration: the
     gradient by `estimator`, projected under the chattering constraint
@@ -641,81 +746,97 @@ def tune_gradient(
     the cases clipped, or the gradient a thousand times longer than the first one) or two
     line searches along one gradient have failed, that iteration's direction is the exact
     loop's zeroth-order estimate instead (`estimator` "zeroth"; the row's `estimator`
-    records it). Runs until `steps`
+    records it, and `exploded` the iterations where the FO gradient was computed and
+    discarded). After an explosion the FO gradient is not computed again for one iteration,
+    then two, four, ... while it keeps exploding (the back-off is reset by an FO gradient
+    that does not explode), so a regime where the pathwise derivative is useless costs the
+    ZO estimate alone. Runs until `steps`
     iterations or `budget_s` seconds of wall time (compilation included; at least one
     iteration), validating every `eval_every` accepted steps. Returns the best validated gains
-    and the history (one row per iteration, `train` the exact objective after it)."""
+    and the history (one row per iteration, `train` the exact objective after it).
+
+    `checkpoint`: a file the whole state (iterate, optimiser and line-search state, random
+    key, history, best gains) is written to after every iteration; if it exists, the run
+    continues from it, with the same numbers as an uninterrupted run (the wall-time budget
+    counts the time before the interruption)."""
     _check_budget(budget_s, steps)
     check_choice("estimator", estimator, ESTIMATORS)
     mask = tune_mask() if mask is None else mask
-    ev = _Evaluator(tuner, gains, mask, train, valid, callback)
-    opts = backend_compiler_options()
-    direction = optax.normalize_by_update_norm(-step_size) if optimizer is None else optimizer
-    opt = optax.chain(
-        direction,
-        optax.scale_by_backtracking_linesearch(
-            max_backtracking_steps=max_backtracking, decrease_factor=0.5, increase_factor=2.0,
-            max_learning_rate=max_step_scale,
-        ),
-    )  # fmt: skip
+    ev = _Evaluator(tuner, gains, mask, train, valid, callback, checkpoint, "gradient")
+    opt = _step_rule(step_size, max_backtracking, max_step_scale, optimizer)
 
-    def value_fn(v, cases, inv):
-        return tuner.exact_loss(ev.gains(v), cases) * inv
-
-    @eqx.filter_jit(compiler_options=opts)
     def estimate(v, key, w, cases, which):
-        est = estimate_gradient(tuner, v, ev.unravel, ev.frozen, cases, key,
-                                estimator=which, sigma=sigma, weights=w, clip=clip)  # fmt: skip
-        g, projected = projected_direction(est["grad"], est["chattering_grad"],
-                                           est["chattering"], tuner.weights, margin)  # fmt: skip
-        return g, projected, est
+        return ev.run(_estimate_program, v, key, w, cases, which, sigma, clip, margin)
 
-    @eqx.filter_jit(compiler_options=opts)
     def update(v, state, g, value, cases, inv):
-        # The optimiser sees the objective over its starting value (`inv` = 1 / J_0): its steps
-        # are then free of the objective's units, as the log-gain coordinates are. optax mixes
-        # its int32 counters with floats: standard promotion there even when the caller runs
-        # with jax_numpy_dtype_promotion="strict".
-        with jax.numpy_dtype_promotion("standard"):
-            step, state = opt.update(g * inv, state, v, value=value * inv, grad=g * inv,
-                                     value_fn=value_fn, cases=cases, inv=inv)  # fmt: skip
-        ls = state[-1]
-        return v + step, state, ls.value / inv, ls.info.num_linesearch_steps, ls.learning_rate
+        return _compiled(_update_program)(opt, tuner, ev.template, ev.frozen, v, state, g, value,
+                                          cases, inv)  # fmt: skip
 
-    @eqx.filter_jit(compiler_options=opts)
     def case_values(v, cases):
-        j, tv = tuner.exact_objectives(ev.gains(v), cases, batched=False)
-        return j, tuner.batch(j, tv)
+        return ev.run(_case_values_program, v, cases)
 
-    v = ev.flat0
-    with jax.numpy_dtype_promotion("standard"):
-        state = opt.init(v)
-    j_cases, value = case_values(v, train)
-    ev.sims += 1
-    value = float(value)
-    inv = jnp.asarray(1.0 / value if np.isfinite(value) and value > 0 else 1.0)
-    ev.validate(v, value)
-    ev.record(step=0, train=value, valid=ev.best[0], accepted=True)
-    key = jax.random.PRNGKey(seed)
-    accepted = 0
-    k = 0
-    last = None  # the gradient at the current design, when it can be reused
-    rejected = 0  # consecutive rejected steps
-    norm0 = None  # the first gradient's norm
-    w = aggregate_weights(j_cases, tuner.how, tuner.level)  # updated with `j_cases`
+    names = ("v", "state", "value", "inv", "key", "accepted", "k", "last", "rejected", "norm0",
+             "skip_first", "backoff", "w")  # the loop's state, as checkpointed  # fmt: skip
+    saved = ev.restore()
+    if saved is None:
+        v = ev.flat0
+        with jax.numpy_dtype_promotion("standard"):
+            state = opt.init(v)
+        j_cases, value = case_values(v, train)
+        ev.sims += 1
+        value = float(value)
+        inv = jnp.asarray(1.0 / value if np.isfinite(value) and value > 0 else 1.0)
+        ev.validate(v, value)
+        ev.record(step=0, train=value, valid=ev.best[0], accepted=True)
+        key = jax.random.PRNGKey(seed)
+        accepted = 0
+        k = 0
+        last = None  # the gradient at the current design, when it can be reused
+        rejected = 0  # consecutive rejected steps
+        norm0 = None  # the first gradient's norm
+        skip_first = 0  # iterations left before the FO gradient is tried again
+        backoff = 1  # the next back-off after an explosion
+        w = aggregate_weights(j_cases, tuner.how, tuner.level)  # the cases' weights
+    else:
+        saved = jax.tree_util.tree_map(jnp.asarray, saved)
+        v, state, value, inv, key, accepted, k, last, rejected, norm0, skip_first, backoff, w = (
+            saved[n] for n in names
+        )  # fmt: skip
+        value, accepted, k, rejected = float(value), int(accepted), int(k), int(rejected)
+        skip_first, backoff = int(skip_first), int(backoff)
+        norm0 = None if norm0 is None else float(norm0)
+
+    def save():
+        if ev.checkpoint is None:
+            return
+        loc = dict(v=v, state=state, value=value, inv=inv, key=key, accepted=accepted, k=k,
+                   last=last, rejected=rejected, norm0=norm0, skip_first=skip_first,
+                   backoff=backoff, w=w)  # fmt: skip
+        ev.save(jax.device_get(loc))
+
+    if saved is None:
+        save()
     while _budget_left(ev, budget_s, k, steps):
         k += 1
         key, sub = jax.random.split(key)
         which = estimator
-        if last is None:
+        exploded = False
+        if last is None and skip_first > 0 and estimator != "zeroth":
+            skip_first -= 1
+            which = "zeroth"  # backing off from an exploded pathwise derivative
+        elif last is None:
             g, projected, est = estimate(v, sub, w, train, which)
             # a batch simulation of the surrogate (FO) and two of the exact loop (ZO, 2N)
             ev.sims += (estimator != "zeroth") + 2.0 * (estimator != "first")
             if estimator != "zeroth":
                 norm = float(est["norm_first"])
                 norm0 = norm if norm0 is None else norm0
-                if int(est["clipped"]) > explode * ev.n_train or not norm < 1e3 * norm0:
-                    which = "zeroth"  # the pathwise derivative exploded: the exact loop's ZO
+                exploded = int(est["clipped"]) > explode * ev.n_train or not norm < 1e3 * norm0
+                if exploded:  # the pathwise derivative exploded: the exact loop's ZO
+                    which = "zeroth"
+                    skip_first, backoff = backoff, 2 * backoff
+                else:
+                    backoff = 1
         elif rejected >= 2:
             which = "zeroth"  # two line searches failed along this gradient: a new direction
         else:
@@ -726,13 +847,15 @@ def tune_gradient(
         if not bool(jnp.all(jnp.isfinite(g))):
             ev.record(step=k, train=value, accepted=False, note="non-finite gradient")
             rejected, last = rejected + 1, None
+            save()
             continue
         v_new, state, new_value, n_ls, lr = update(v, state, g, jnp.asarray(value), train, inv)
         ev.sims += int(n_ls)
         new_value = float(new_value)
         ok = bool(jnp.all(jnp.isfinite(v_new))) and np.isfinite(new_value) and new_value < value
         row = dict(step=k, estimator=which, alpha=est["alpha"], projected=bool(projected),
-                   linesearch_steps=int(n_ls), step_scale=lr, accepted=ok)  # fmt: skip
+                   linesearch_steps=int(n_ls), step_scale=lr, accepted=ok,
+                   exploded=exploded)  # fmt: skip
         for name in ("smooth_value", "chattering", "norm_first", "norm_zeroth",
                      "cos_first_zeroth"):  # fmt: skip
             if name in est:
@@ -746,15 +869,18 @@ def tune_gradient(
             v, value = v_new, new_value
             accepted += 1
             if tuner.how != "mean":  # the per-case values that weight the cases' gradients
-                j_cases = case_values(v, train)[0]
-                w = aggregate_weights(j_cases, tuner.how, tuner.level)
+                w = aggregate_weights(case_values(v, train)[0], tuner.how, tuner.level)
                 ev.sims += 1
             if accepted % eval_every == 0:
                 row["valid"] = ev.validate(v, value)
         row["train"] = value
         ev.record(**row)
-    if accepted % eval_every != 0:
-        ev.validate(v, value)
+        save()
+    if not ev.finished:
+        if accepted % eval_every != 0:
+            ev.validate(v, value)
+        ev.finished = True
+        save()
     return ev.result(), ev.history
 
 
@@ -771,21 +897,35 @@ def tune_cma(
     mask: TunableGains | None = None,
     seed: int = 0,
     callback: Callable[[dict], None] | None = None,
+    checkpoint: str | Path | None = None,
 ) -> tuple[TunableGains, list[dict]]:
     """Derivative-free baseline: CMA-ES (the `cma` package) on the exact objective of the
     training batch in the same unconstrained coordinates; each generation is one batched
     simulation of every candidate on every training case. Runs for `budget_s` seconds of wall
     time (at least one generation) or `generations`; the best training candidate is validated
-    whenever it improves, and the best validated gains are returned."""
+    whenever it improves, and the best validated gains are returned. `checkpoint`: as in
+    `tune_gradient` (the strategy is saved after every generation, with NumPy's global random
+    state, which `cma` draws from)."""
     _check_budget(budget_s, generations, "generations")
     mask = tune_mask() if mask is None else mask
-    ev = _Evaluator(tuner, gains, mask, train, valid, callback)
+    ev = _Evaluator(tuner, gains, mask, train, valid, callback, checkpoint, "cma")
     d = ev.flat0.shape[0]
     popsize = popsize or 4 + int(3 * math.log(d))
     options = {"popsize": popsize, "seed": seed + 1, "verbose": -9}
-    es = cma.CMAEvolutionStrategy(np.asarray(ev.flat0), sigma0, options)
-    best_train = ev.start()
-    gen = 0
+    saved = ev.restore()
+    if saved is None:
+        es = cma.CMAEvolutionStrategy(np.asarray(ev.flat0), sigma0, options)
+        best_train = ev.start()
+        gen = 0
+    else:
+        es, best_train, gen = saved["es"], saved["best_train"], saved["gen"]
+        np.random.set_state(saved["numpy_random"])
+
+    def save():
+        ev.save(dict(es=es, best_train=best_train, gen=gen, numpy_random=np.random.get_state()))
+
+    if saved is None:
+        save()
     while _budget_left(ev, budget_s, gen, generations):
         gen += 1
         xs = es.ask()
@@ -797,6 +937,9 @@ def tune_cma(
             best_train = float(fs[i])
             row["valid"] = ev.validate(xs[i], best_train)
         ev.record(**row)
+        save()
+    ev.finished = True
+    save()
     return ev.result(), ev.history
 
 
@@ -813,17 +956,28 @@ def tune_random(
     mask: TunableGains | None = None,
     seed: int = 0,
     callback: Callable[[dict], None] | None = None,
+    checkpoint: str | Path | None = None,
 ) -> tuple[TunableGains, list[dict]]:
     """Random search: candidates drawn around the starting gains, $\\theta_0 + \\sigma Z$ in the
     unconstrained coordinates, simulated `batch_size` at a time on the training batch; the
     best is validated whenever it improves. Runs for `budget_s` seconds (at least one batch)
-    or `batches`."""
+    or `batches`. `checkpoint`: as in `tune_gradient`."""
     _check_budget(budget_s, batches, "batches")
     mask = tune_mask() if mask is None else mask
-    ev = _Evaluator(tuner, gains, mask, train, valid, callback)
-    rng = np.random.default_rng(seed + 2)
-    best_train = ev.start()
-    b = 0
+    ev = _Evaluator(tuner, gains, mask, train, valid, callback, checkpoint, "random")
+    saved = ev.restore()
+    if saved is None:
+        rng = np.random.default_rng(seed + 2)
+        best_train = ev.start()
+        b = 0
+    else:
+        rng, best_train, b = saved["rng"], saved["best_train"], saved["b"]
+
+    def save():
+        ev.save(dict(rng=rng, best_train=best_train, b=b))
+
+    if saved is None:
+        save()
     while _budget_left(ev, budget_s, b, batches):
         b += 1
         xs = np.asarray(ev.flat0)[None] + sigma * rng.standard_normal((batch_size, ev.flat0.size))
@@ -834,6 +988,9 @@ def tune_random(
             best_train = float(fs[i])
             row["valid"] = ev.validate(xs[i], best_train)
         ev.record(**row)
+        save()
+    ev.finished = True
+    save()
     return ev.result(), ev.history
 
 
@@ -1130,7 +1287,10 @@ def run_methods(problem: TuningProblem, *, weights: ObjectiveWeights | None = No
     """Tune by every method of the problem's options, each for the same wall-time budget,
     and compare them with the paper's gains on the held-out cases (exact loop). With `out`,
     each method's gains (`gains_METHOD.json`) and history (`history_METHOD.json`) are
-    written as soon as it finishes, so an interruption keeps the finished methods."""
+    written as soon as it finishes, and its state after every iteration to
+    `checkpoint_METHOD.pkl` (the `checkpoint` of `tune_gradient`); a method whose checkpoint
+    exists continues from it (a finished one returns its result at once), so a rerun into
+    the same `out` loses nothing of an interrupted one."""
     o = problem.opts
     tuner = problem.tuner(weights)
     common = dict(mask=problem.mask, seed=int(problem.study.seed), budget_s=o["budget_s"])
@@ -1146,7 +1306,7 @@ def run_methods(problem: TuningProblem, *, weights: ObjectiveWeights | None = No
         return cb
 
     for method in o["methods"]:
-        t0 = time.perf_counter()
+        common["checkpoint"] = None if out is None else out / f"checkpoint_{method}.pkl"
         if method == "gradient":
             g, hist = tune_gradient(
                 tuner, problem.start, problem.train, problem.valid, steps=o["steps"],
@@ -1164,7 +1324,8 @@ def run_methods(problem: TuningProblem, *, weights: ObjectiveWeights | None = No
                 tuner, problem.start, problem.train, problem.valid, sigma=o["random_sigma"],
                 batch_size=o["random_batch"], callback=say(method), **common,
             )  # fmt: skip
-        runs[method] = dict(gains=g, history=hist, wall_s=time.perf_counter() - t0)
+        # the method's own wall time (a resumed method's includes the time before the pause)
+        runs[method] = dict(gains=g, history=hist, wall_s=hist[-1]["wall"])
         if out is not None:
             save_gains(g, out / f"gains_{method}.json")
             (out / f"history_{method}.json").write_text(json.dumps(hist, indent=1))
@@ -1186,14 +1347,70 @@ def run_methods(problem: TuningProblem, *, weights: ObjectiveWeights | None = No
                 chattering_limit_ratio=limit_ratio)  # fmt: skip
 
 
-def run_tuning(path: str | Path, out: str | Path, *, progress: bool = True, **overrides) -> dict:
+RUN_FILE = "run.json"
+"""The record of a tuning run in its output directory: the tuning file and the overrides."""
+
+
+def _tuning_outputs(out: Path) -> list[Path]:
+    if not out.is_dir():
+        return []
+    names = (RUN_FILE, "tuning.json", "comparison.md", "front.json")
+    return sorted(p for p in out.iterdir() if p.name in names or p.name.startswith(
+        ("gains_", "history_", "checkpoint_", "convergence.", "front.", "ratio_")))  # fmt: skip
+
+
+def prepare_tuning_output(path: str | Path, out: str | Path, resume: bool = False,
+                          force: bool = False, **overrides) -> None:  # fmt: skip
+    """Check the output directory of a tuning run before any work: a directory that holds a
+    run is refused unless `resume` (which requires the same tuning file, compared by value,
+    and the same overrides, naming the keys that differ) or `force` (which removes it)."""
+    out = Path(out)
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ValueError(f"cannot read the tuning file {path}: {exc.strerror or exc}") from None
+    except UnicodeDecodeError:
+        raise ValueError(f"the tuning file {path} is not UTF-8 text") from None
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {str(out)!r} is not a directory")
+    record = dict(tuning_file=text, overrides={k: v for k, v in overrides.items() if v is not None})
+    existing = _tuning_outputs(out)
+    if existing and force:
+        for p in existing:
+            shutil.rmtree(p) if p.is_dir() else p.unlink()
+    elif existing and not resume:
+        raise ValueError(f"{out} holds a tuning run; use --resume to continue it or --force to "
+                         "start over")  # fmt: skip
+    elif existing:
+        if not (out / RUN_FILE).exists():
+            raise ValueError(f"{out} holds no {RUN_FILE} to resume from; use --force to start "
+                             "over")  # fmt: skip
+        old = json.loads((out / RUN_FILE).read_text())
+        changed = study_differences(old["tuning_file"], text)
+        a, b = old["overrides"], record["overrides"]
+        changed += [f"--{k} ({a.get(k, '(unset)')!r} -> {b.get(k, '(unset)')!r})"
+                    for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]  # fmt: skip
+        if changed:
+            raise ValueError(
+                f"{out} holds a different tuning run: {', '.join(changed[:5])}"
+                f"{' and more' if len(changed) > 5 else ''} differ; use another --out or --force"
+            )
+    out.mkdir(parents=True, exist_ok=True)
+    if not (out / RUN_FILE).exists():
+        (out / RUN_FILE).write_text(json.dumps(record, indent=1))
+
+
+def run_tuning(path: str | Path, out: str | Path, *, progress: bool = True, resume: bool = False,
+               force: bool = False, **overrides) -> dict:  # fmt: skip
     """The whole tuning study of a file: every method of `tuning.methods` (gradient, CMA-ES,
     random search) from the paper's gains for the same wall-time budget, then a held-out
     exact-loop comparison with the paper's gains on cases drawn with another seed. Writes the
     gains files, `tuning.json` (options, histories, held-out rows), `comparison.md` and the
-    convergence plots (against wall time and simulations) to `out`."""
+    convergence plots (against wall time and simulations) to `out`, and every method's
+    checkpoint as it goes (`run_methods`): `resume` continues an interrupted run
+    (`prepare_tuning_output`)."""
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    prepare_tuning_output(path, out, resume, force, **overrides)
     t0 = time.perf_counter()
     problem = tuning_problem(path, **overrides)
     setup_s = time.perf_counter() - t0
@@ -1223,12 +1440,13 @@ def _summary(problem, result, setup_s, total_s) -> dict:
 
 
 def run_front(path: str | Path, out: str | Path, *, ratios=None, progress: bool = True,
-              **overrides) -> dict:  # fmt: skip
+              resume: bool = False, force: bool = False, **overrides) -> dict:  # fmt: skip
     """The trade-off front: the tuning study at several chattering budgets (`ratios` times
     the paper's, default `tuning.front_ratios`), each in `out/ratio_R/`; plots held-out p95
-    RMS tracking error against the chattering for the paper's gains and every method."""
+    RMS tracking error against the chattering for the paper's gains and every method.
+    `resume` and `force` as in `run_tuning`."""
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    prepare_tuning_output(path, out, resume, force, ratios=ratios, **overrides)
     problem = tuning_problem(path, **overrides)
     ratios = list(ratios or problem.opts["front_ratios"])
     points = []

@@ -125,3 +125,104 @@ def test_montecarlo_options_are_checked_by_their_names(tmp_path, capsys):
     _one_line_error(capsys, "--chunk-size")
     assert cli_main(["montecarlo", str(study), "--out", str(tmp_path), "--devices", "999"]) == 2
     _one_line_error(capsys, "--devices", "xla_force_host_platform_device_count")
+
+
+def test_oversized_requests_are_refused_before_any_work(tmp_path, capsys, no_simulation):
+    """A billion-case study and a 5,000 s trajectory logged at every step are refused with
+    their memory estimate and the way out (--yes), before anything is planned or run."""
+    from tests.test_montecarlo import STUDY
+
+    huge = tmp_path / "huge.toml"
+    huge.write_text(STUDY.replace("cases = 3\n", "cases = 1000000000\n"))
+    out = tmp_path / "out"
+    assert cli_main(["montecarlo", str(huge), "--out", str(out)]) == 2
+    _one_line_error(capsys, "2000000000 cases", "GiB", "--yes")
+    assert not out.exists()
+    argv = ["simulate", "--duration", "5000", "--log-every", "1", "--out", str(tmp_path / "c.nc")]
+    assert cli_main(argv) == 2
+    _one_line_error(capsys, "5000000 samples", "--log-every", "--yes")
+
+
+def test_tune_refuses_an_existing_run_unless_resumed_or_forced(tmp_path, capsys):
+    """One overwrite rule: a directory holding a tuning run is refused, --resume needs the
+    same tuning file (compared by value, comments aside) and names what differs, --force
+    clears it. All before any simulation."""
+    from hosmjax._tuning import prepare_tuning_output
+
+    study = tmp_path / "t.toml"
+    text = open("sweeps/tuning.toml").read()
+    study.write_text(text)
+    out = tmp_path / "run"
+    prepare_tuning_output(study, out, steps=2)
+    (out / "history_gradient.json").write_text("[]")
+    assert cli_main(["tune", str(study), "--out", str(out), "--steps", "2"]) == 2
+    _one_line_error(capsys, "holds a tuning run", "--resume", "--force")
+    study.write_text("# a comment changes nothing\n" + text)
+    prepare_tuning_output(study, out, resume=True, steps=2)  # the same run: accepted
+    with pytest.raises(ValueError, match=r"--steps \(2 -> 3\)"):
+        prepare_tuning_output(study, out, resume=True, steps=3)
+    study.write_text(text.replace("budget_s = 300.0", "budget_s = 200.0"))
+    with pytest.raises(ValueError, match=r"tuning.budget_s \(300.0 -> 200.0\)"):
+        prepare_tuning_output(study, out, resume=True, steps=2)
+    prepare_tuning_output(study, out, force=True)
+    assert sorted(p.name for p in out.iterdir()) == ["run.json"]
+
+
+
+def _tiny_tuning(tmp_path):
+    text = (open("sweeps/tuning.toml").read()
+            .replace("duration = 8.0", "duration = 0.3")
+            .replace("settle_time = 2.0", "settle_time = 0.1")
+            .replace("cases = 96 ", "cases = 4 ")
+            .replace("train_cases = 128", "train_cases = 2")
+            .replace("valid_cases = 64", "valid_cases = 2")
+            .replace("test_cases = 256", "test_cases = 2")
+            .replace("settle = 2.0", "settle = 0.1"))  # fmt: skip
+    assert "duration = 0.3" in text and "train_cases = 2" in text and "cases = 4 " in text
+    path = tmp_path / "tiny.toml"
+    path.write_text(text)
+    return path
+
+
+@pytest.mark.slow  # three tuning processes, each compiling the gradient's programs
+def test_tune_interrupted_by_sigint_resumes_to_the_same_gains(tmp_path):
+    """SIGINT to a running `hosmjax tune` (after its first gradient iteration is
+    checkpointed): exit 130 with the way to go on; `--resume` then ends with the gains file
+    of an uninterrupted run, byte for byte."""
+    import pickle
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from tests.test_montecarlo import _env
+
+    path = _tiny_tuning(tmp_path)
+    env = _env(tmp_path)
+    cmd = [sys.executable, "-m", "hosmjax", "tune", str(path), "--methods", "gradient",
+           "--steps", "4", "--budget", "100000"]  # fmt: skip
+    ref = subprocess.run([*cmd, "--out", str(tmp_path / "ref")], env=env, capture_output=True)
+    assert ref.returncode == 0, ref.stderr.decode()[-2000:]
+    out = tmp_path / "run"
+    p = subprocess.Popen([*cmd, "--out", str(out)], env=env, stderr=subprocess.PIPE)
+    ckpt = out / "checkpoint_gradient.pkl"
+    deadline = time.time() + 600
+    while time.time() < deadline and p.poll() is None:
+        try:
+            if len(pickle.loads(ckpt.read_bytes())["history"]) >= 2:
+                break
+        except (OSError, EOFError, pickle.UnpicklingError, KeyError):
+            pass
+        time.sleep(0.05)
+    assert p.poll() is None, "the run ended before it could be interrupted"
+    p.send_signal(signal.SIGINT)
+    err = p.communicate(timeout=120)[1].decode()
+    assert p.returncode == 130, err[-2000:]
+    assert "interrupted" in err and "--resume" in err and "Traceback" not in err
+    assert not (out / "gains_gradient.json").exists()
+    resumed = subprocess.run([*cmd, "--out", str(out), "--resume"], env=env,
+                             capture_output=True)  # fmt: skip
+    assert resumed.returncode == 0, resumed.stderr.decode()[-2000:]
+    same = (out / "gains_gradient.json").read_bytes() == (
+        tmp_path / "ref" / "gains_gradient.json").read_bytes()  # fmt: skip
+    assert same

@@ -154,3 +154,16 @@ def test_loop_gains_build_the_same_loop_as_apply():
         values = hj.loop_gains(json.loads(json.dumps(g.to_dict())))
         for k, v in hj.loop_gains(g).items():
             np.testing.assert_allclose(values[k], v, rtol=1e-13)
+
+
+def test_pole_sign_errors_say_which_convention_each_file_uses(tmp_path):
+    """A gains file lists the poles (negative); a study file the poles' speeds (positive):
+    each error says so."""
+    d = hj.TunableGains.paper().to_dict()
+    d["position_poles"] = [5.0, 5.0, 5.0, 5.0]
+    path = tmp_path / "positive.json"
+    path.write_text(json.dumps(d))
+    with pytest.raises(ValueError, match="negative for a stable loop.*position_pole"):
+        hj.load_gains(path)
+    with pytest.raises(ValueError, match=r"speed p > 0 of the poles at -p"):
+        hj.parse_study("[study]\ncases = 1\n[controller]\nposition_pole = -5.0\n")

@@ -189,6 +189,8 @@ def _check_against_trajectory(ds, study, idx, gains=None):
         if int(m.status) == 0:
             over = np.where(alive & (np.abs(e[:, :3]).max(1) > 0.05))[0]
             expect = t[over[-1]] + 0.01 if over.size else 0.0
+            if over.size and over[-1] == t.size - 1:  # outside the band at the end
+                expect = np.inf
             np.testing.assert_allclose(float(m.settling_time), expect, rtol=1e-12)
 
 
@@ -310,7 +312,16 @@ def test_report_table_and_plots(reference, capsys):
     text = capsys.readouterr().out
     assert "failure rate 3/6" in text and "Wilson" in text
     table, paths = report(out, failure_map=("initial.estimate_scale", "plant.m"))
-    assert any(p.endswith("failure_map.png") for p in paths)
+    assert any(p.endswith("failure_map_initial-estimate-scale_plant-m.png") for p in paths)
+    assert "settling_time [s]" in table
+    # a component of a vector input; a map over other inputs does not replace the first
+    _, more = report(out, failure_map=("disturbance.sinusoid.phase[2]", "plant.m"))
+    assert any(p.endswith("failure_map_disturbance-sinusoid-phase-2_plant-m.png") for p in more)
+    assert all(Path(p).exists() for p in paths + more)
+    with pytest.raises(ValueError, match=r"components \[0\] to \[5\]"):
+        report(out, failure_map=("disturbance.sinusoid.phase[6]", "plant.m"))
+    with pytest.raises(ValueError, match="its inputs: .*plant.m"):
+        report(out, failure_map=("plant.mass", "plant.m"), plots=False)
     assert any(p.endswith("error_bands.png") for p in paths)
     assert all(Path(p).exists() for p in paths)
 
@@ -351,3 +362,47 @@ def test_two_processes_jax_distributed(reference, tmp_path):
         _, err = p.communicate(timeout=600)
         assert p.returncode == 0, err.decode()[-2000:]
     xr.testing.assert_identical(read_results(out), ref)
+
+
+def test_study_size_counts_what_the_run_produces(reference, study):
+    """The size estimate from counts alone: its chunks are the plan's, its case-steps the
+    cases' control periods, and its bytes those of the merged dataset's values (to the few
+    labels it does not count)."""
+    out, ds = reference
+    size = hj.study_size(study, CHUNK)
+    from hosmjax._montecarlo import group_config, plan_chunks
+
+    assert size["cases"] == ds.sizes["case"] == study.n_cases
+    assert size["chunks"] == len(plan_chunks(study, CHUNK))
+    assert size["case_steps"] == sum(
+        study.cases_per_group * group_config(g).n_steps for g in study.groups()
+    )
+    values = sum(v.size for v in ds.data_vars.values())
+    assert size["results_bytes"] == pytest.approx(8 * values, rel=0.05)
+    traces = hj.read_traces(out) if study.log_cases else None
+    if traces is not None:
+        assert size["traces_bytes"] == traces["tracking_error"].size * 8
+
+
+def test_a_study_over_its_time_limit_stops_after_the_calibration(reference, study, tmp_path):
+    """With a time limit the study is timed on its second chunk; over the limit it stops with
+    how long it would take, keeping both chunks, and a resumed run gives the same study."""
+    _, ref = reference
+    out = tmp_path / "long"
+    with pytest.raises(ValueError, match=r"would take about .*--resume --yes"):
+        run_study(study, out, chunk_size=CHUNK, time_limit_s=1e-9)
+    assert len(list((out / "chunks").glob("cases_*.nc"))) == 2
+    assert not (out / "results.nc").exists()
+    xr.testing.assert_identical(run_study(study, out, chunk_size=CHUNK, resume=True), ref)
+
+
+def test_report_of_a_read_only_study_still_gives_its_table(reference, monkeypatch):
+    """A study directory that cannot be written (another user's, a read-only mount): the
+    table, and a note instead of the plots."""
+    import hosmjax._montecarlo as mc
+
+    out, _ = reference
+    monkeypatch.setattr(mc.os, "access", lambda path, mode: False)
+    table, paths = report(out)
+    assert "failure rate 3/6" in table and "not writable" in table and "--no-plots" in table
+    assert paths == []

@@ -1,7 +1,10 @@
 """The figure script end to end (quick settings): every file is written, and the claims
 report's numbers are recomputed from the datasets read back from disk."""
 
+import dataclasses
 import math
+import subprocess
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,12 +15,43 @@ from paper_figures import FIGURES
 from paper_figures._claims import _position_alpha, compute_claims, parse_claims_json
 from paper_figures._simulate import BATCHES
 
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _git_status() -> str | None:
+    """The checkout's `git status` (None outside a git checkout)."""
+    try:
+        return subprocess.run(["git", "status", "--porcelain", "--untracked-files=all"],
+                              cwd=ROOT, capture_output=True, text=True, check=True).stdout
+    except (OSError, subprocess.CalledProcessError):
+        return None
+
 
 @pytest.fixture(scope="module")
 def quick_out(tmp_path_factory):
+    from hosmjax._cli import main as cli_main
+
     out = tmp_path_factory.mktemp("figs")
-    assert paper_figures.main(["--out", str(out), "--quick"]) == 0
+    before = _git_status()
+    assert cli_main(["figures", "--out", str(out), "--quick"]) == 0
+    assert _git_status() == before  # nothing written outside --out
     return out
+
+
+@pytest.mark.slow  # a second reproduction, on a short horizon
+def test_full_figures_write_nothing_outside_out(tmp_path, monkeypatch):
+    """`hosmjax figures --out DIR` without --quick (the full settings' code path, on a short
+    horizon) leaves the checkout as it was: the README's copies are `make figures`' alone."""
+    import paper_figures._simulate as sim
+    from hosmjax._cli import main as cli_main
+
+    monkeypatch.setattr(sim, "FULL", dataclasses.replace(sim.QUICK, quick=False))
+    before = _git_status()
+    if before is None:
+        pytest.skip("not a git checkout")
+    assert cli_main(["figures", "--out", str(tmp_path)]) == 0
+    assert _git_status() == before
+    assert (tmp_path / "claims.md").is_file()
 
 
 def test_writes_every_file(quick_out):

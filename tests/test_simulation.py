@@ -1,6 +1,7 @@
 """The sampled-data closed loop: error dynamics, batching, per-case status."""
 
 import diffrax
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -289,3 +290,15 @@ def test_logged_samples_equal_control_step_with_log():
                 np.testing.assert_allclose(hi, v.max(0), rtol=1e-12, atol=1e-12, err_msg=name)
                 assert np.all(np.ptp(v, axis=0) > 0), name  # the signals move within a block
             block = {name: [] for name in block}
+
+
+def test_trajectory_nbytes_is_the_logged_trajectory():
+    """The size estimate behind `hosmjax simulate`'s memory guard, from shapes alone, equals
+    the bytes of the trajectory a run returns."""
+    loop, case = hj.paper_loop(), hj.paper_case("b")
+    cfg = hj.SimulationConfig(dt=1e-2, duration=0.5, log_every=5)
+    res = eqx.filter_jit(hj.simulate)(loop, case, cfg)
+    got = sum(a.nbytes for a in jax.tree_util.tree_leaves(res.trajectory))
+    assert hj.trajectory_nbytes(loop, case, cfg) == got
+    longer = hj.SimulationConfig(dt=1e-2, duration=1.0, log_every=5)
+    assert hj.trajectory_nbytes(loop, case, longer) == 2 * got

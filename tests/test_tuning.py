@@ -331,3 +331,46 @@ def test_run_tuning_writes_every_method_as_it_finishes(tmp_path):
         assert np.all(np.isfinite(g.position_gains)) and np.all(g.position_gains > 0)
     assert [r["design"] for r in summary["held_out"]] == ["paper", "gradient", "cma", "random"]
     assert (out / "comparison.md").is_file() and (out / "convergence.png").is_file()
+
+
+class _Interrupt:
+    """A callback that raises KeyboardInterrupt (Ctrl-C) when the row of iteration `at` is
+    recorded: the checkpoint then holds the state after iteration `at - 1`."""
+
+    def __init__(self, at):
+        self.at = at
+
+    def __call__(self, row):
+        if row["step"] == self.at:
+            raise KeyboardInterrupt
+
+
+def test_interrupted_tuning_resumes_to_the_same_result(small_problem, tmp_path):
+    """Each method, interrupted after its first iteration and continued from its checkpoint,
+    ends with the gains and the history of an uninterrupted run, bit for bit (wall times
+    aside); a finished checkpoint returns its result at once, and a checkpoint of another run
+    is refused."""
+    cases, cfg, weights = small_problem
+    tuner = hj.Tuner(base=hj.paper_loop(), config=cfg, weights=weights, segment=50)
+    paper = hj.TunableGains.paper()
+    runs = ((hj.tune_gradient, dict(steps=3)),
+            (hj.tune_cma, dict(generations=3, popsize=4)),
+            (hj.tune_random, dict(batches=3, batch_size=2)))  # fmt: skip
+    for tune, kw in runs:
+        ref, ref_hist = tune(tuner, paper, cases, cases, **kw)
+        ckpt = tmp_path / f"{tune.__name__}.pkl"
+        with pytest.raises(KeyboardInterrupt):
+            tune(tuner, paper, cases, cases, checkpoint=ckpt, callback=_Interrupt(2), **kw)
+        assert ckpt.exists() and not ckpt.with_name(ckpt.name + ".partial").exists()
+        got, hist = tune(tuner, paper, cases, cases, checkpoint=ckpt, **kw)
+        flat = lambda g: np.asarray(jax.flatten_util.ravel_pytree(g)[0])  # noqa: E731
+        np.testing.assert_array_equal(flat(got), flat(ref))
+        strip = lambda h: [{k: v for k, v in r.items() if k != "wall"} for r in h]  # noqa: E731
+        assert json.dumps(strip(hist)) == json.dumps(strip(ref_hist)), tune.__name__
+        # finished: the same result again, without another iteration
+        again, hist2 = tune(tuner, paper, cases, cases, checkpoint=ckpt, **kw)
+        np.testing.assert_array_equal(flat(again), flat(ref))
+        assert len(hist2) == len(hist)
+    with pytest.raises(ValueError, match="checkpoint .* of another run"):
+        hj.tune_random(tuner, paper, cases, cases, checkpoint=tmp_path / "tune_cma.pkl",
+                       batches=1)  # fmt: skip
