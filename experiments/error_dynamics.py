@@ -13,10 +13,13 @@ import argparse
 import json
 
 import diffrax
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 import hosmjax as hj
+
+jax.config.update("jax_enable_x64", True)  # hosmjax computes in float64
 
 
 def linear_error_solution(loop, x0, ts):

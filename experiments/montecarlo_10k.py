@@ -17,7 +17,11 @@ import resource
 import time
 from pathlib import Path
 
+import jax
+
 from hosmjax import load_study, parse_study, report, run_study
+
+jax.config.update("jax_enable_x64", True)  # hosmjax computes in float64
 
 STUDY = Path(__file__).resolve().parents[1] / "sweeps" / "montecarlo_10k.toml"
 

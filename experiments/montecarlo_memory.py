@@ -21,7 +21,9 @@ STUDY = Path(__file__).resolve().parents[1] / "sweeps" / "montecarlo_10k.toml"
 
 CHILD = r"""
 import json, resource, sys, time
+import jax
 import hosmjax as hj
+jax.config.update("jax_enable_x64", True)
 
 text, out, chunk = sys.argv[1], sys.argv[2], int(sys.argv[3])
 study = hj.parse_study(text)

@@ -9,9 +9,12 @@ from __future__ import annotations
 import argparse
 import json
 
+import jax
 import numpy as np
 
 import hosmjax as hj
+
+jax.config.update("jax_enable_x64", True)  # hosmjax computes in float64
 
 
 def estimation_errors(ds, case, times):

@@ -32,6 +32,8 @@ import xarray as xr  # noqa: E402
 
 import hosmjax as hj  # noqa: E402
 
+jax.config.update("jax_enable_x64", True)  # hosmjax computes in float64
+
 METRICS = ("tracking_rms_position", "tracking_peak_position", "peak_tilt", "settling_time")
 
 

@@ -28,6 +28,8 @@ import optax
 
 import hosmjax as hj
 
+jax.config.update("jax_enable_x64", True)  # hosmjax computes in float64
+
 ROOT = Path(__file__).resolve().parents[1]
 SURROGATES = [("exact", 0.0, "relative"), ("absolute 1e-3", 1e-3, "absolute"),
               ("absolute 1e-2", 1e-2, "absolute"), ("absolute 1e-1", 1e-1, "absolute"),

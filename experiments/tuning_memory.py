@@ -30,6 +30,8 @@ import jax.numpy as jnp
 
 import hosmjax as hj
 
+jax.config.update("jax_enable_x64", True)  # hosmjax computes in float64
+
 STUDY = Path(__file__).resolve().parents[1] / "sweeps" / "tuning.toml"
 
 

@@ -1,163 +1,377 @@
 """hosmjax: batched, differentiable robustness studies of quadrotor feedback linearization
 with a high-order sliding-mode observer (Benallegue, Mokhtari & Fridman, 2006).
 
-Importing the package turns on JAX's float64 mode: sliding-mode observers lose digits in
-float32.
+hosmjax computes in float64 (sliding-mode observers lose digits in float32): switch on JAX's
+float64 mode before creating arrays,
+
+    import jax
+    jax.config.update("jax_enable_x64", True)
+
+(or set ``JAX_ENABLE_X64=1``); a simulation or study started without it raises RuntimeError
+(`require_x64`). Importing the package changes no setting; the command line and the
+scripts of the repository switch it on themselves.
 """
 
-import jax as _jax
+import importlib
+from typing import TYPE_CHECKING
 
-_jax.config.update("jax_enable_x64", True)
+# The public names and their modules. They are imported on first use (PEP 562), so that
+# `import hosmjax` and the command line's --help do not load JAX; `dir(hosmjax)` and
+# `from hosmjax import *` list them all, and a type checker reads the imports below.
+_EXPORTS = {
+    "._compile": (
+        "COMPILER_OPTIONS",
+        "backend_compiler_options",
+    ),
+    "._controller": (
+        "ControllerGains",
+        "hurwitz_coefficients",
+        "inner_loop",
+        "outer_loop",
+        "poly_from_poles",
+        "routh_parameters",
+        "solve_decoupling",
+    ),
+    "._dataset": (
+        "describe",
+        "read_dataset",
+        "trajectory_dataset",
+        "write_dataset",
+    ),
+    "._differentiator": (
+        "LevantDifferentiator",
+        "differentiate",
+        "standard_gains",
+    ),
+    "._disturbances": (
+        "AbstractDisturbance",
+        "AerodynamicDrag",
+        "ConstantDisturbance",
+        "NoDisturbance",
+        "StepDisturbance",
+        "SumDisturbance",
+        "SwitchedSinusoid",
+        "paper_force_disturbance",
+        "paper_moment_disturbance",
+    ),
+    "._gains": (
+        "TunableGains",
+        "describe_gains",
+        "gains_record",
+        "load_gains",
+        "loop_from_gains",
+        "loop_gains",
+        "poles_to_gains",
+        "resolve_gains",
+        "same_gains",
+        "save_gains",
+        "tune_mask",
+    ),
+    "._lie": (
+        "RELATIVE_DEGREE",
+        "LieDerivatives",
+        "decoupling_terms",
+        "flow_derivatives",
+        "lie_derivatives",
+        "lie_terms",
+        "quadrotor_lie_derivatives",
+        "relative_degree",
+    ),
+    "._metrics": (
+        "MetricsAccumulator",
+        "decimated_steps",
+        "summary_table",
+        "wilson_interval",
+    ),
+    "._model": (
+        "DISTURBANCE_NAMES",
+        "INPUT_NAMES",
+        "OUTPUT_NAMES",
+        "STATE_NAMES",
+        "STATE_UNITS",
+        "QuadrotorParams",
+        "controls_from_rotor_forces",
+        "drift",
+        "euler_rate_matrix",
+        "euler_rate_matrix_inverse",
+        "hover_state",
+        "input_matrix",
+        "output",
+        "quadrotor_rhs",
+        "rotor_forces",
+        "rotor_matrix",
+    ),
+    "._montecarlo": (
+        "build_case",
+        "case_metrics",
+        "merge_chunks",
+        "read_results",
+        "read_traces",
+        "report",
+        "run_cases",
+        "run_study",
+        "sample_inputs",
+        "study_size",
+    ),
+    "._observer": (
+        "HOSMObserver",
+        "ObserverState",
+    ),
+    "._plots": (
+        "plot_overview",
+        "save_figure",
+    ),
+    "._reconstruction": ("reconstruct_state",),
+    "._references": (
+        "AbstractReference",
+        "ConstantReference",
+        "SmoothReference",
+        "time_derivatives",
+    ),
+    "._scenarios": (
+        "PAPER_DEFAULTS",
+        "SCENARIOS",
+        "paper_case",
+        "paper_config",
+        "paper_loop",
+        "run_scenarios",
+        "scenario_disturbance",
+        "stack_cases",
+    ),
+    "._simulation": (
+        "RK4",
+        "STATUS_DIVERGED",
+        "STATUS_NAMES",
+        "STATUS_NAN",
+        "STATUS_OK",
+        "STATUS_SINGULAR",
+        "STATUS_TILT",
+        "Case",
+        "ClosedLoop",
+        "LoopState",
+        "PlantArgs",
+        "Signals",
+        "SimulationConfig",
+        "SimulationResult",
+        "StepSummary",
+        "control_step",
+        "initial_state",
+        "plant_dynamics",
+        "plant_step",
+        "simulate",
+        "simulate_batch",
+        "trajectory_nbytes",
+        "true_output_derivatives",
+        "wind_process",
+    ),
+    "._study": (
+        "QUANTITIES",
+        "Study",
+        "load_study",
+        "parse_study",
+    ),
+    "._tuning": (
+        "ESTIMATORS",
+        "CaseMetrics",
+        "ObjectiveWeights",
+        "Tuner",
+        "TuningProblem",
+        "aggregate",
+        "aggregate_weights",
+        "batch_metrics",
+        "batch_objective",
+        "blend",
+        "clip_rows",
+        "constraint_penalty",
+        "estimate_gradient",
+        "held_out_table",
+        "parse_tuning",
+        "plot_convergence",
+        "prepare_tuning_output",
+        "projected_direction",
+        "run_front",
+        "run_metrics",
+        "run_tuning",
+        "split_indices",
+        "study_batch",
+        "tune_cma",
+        "tune_gradient",
+        "tune_random",
+        "tuning_problem",
+        "zeroth_order_samples",
+    ),
+    "._turbulence": (
+        "DiscreteDryden",
+        "DrydenTurbulence",
+        "dryden_sample",
+    ),
+}
+_MODULE_OF = {name: module for module, names in _EXPORTS.items() for name in names}
 
-from ._compile import COMPILER_OPTIONS, backend_compiler_options
-from ._controller import (
-    ControllerGains,
-    hurwitz_coefficients,
-    inner_loop,
-    outer_loop,
-    poly_from_poles,
-    routh_parameters,
-    solve_decoupling,
-)
-from ._dataset import describe, read_dataset, trajectory_dataset, write_dataset
-from ._differentiator import LevantDifferentiator, differentiate, standard_gains
-from ._disturbances import (
-    AbstractDisturbance,
-    AerodynamicDrag,
-    ConstantDisturbance,
-    NoDisturbance,
-    StepDisturbance,
-    SumDisturbance,
-    SwitchedSinusoid,
-    paper_force_disturbance,
-    paper_moment_disturbance,
-)
-from ._gains import (
-    TunableGains,
-    describe_gains,
-    gains_record,
-    load_gains,
-    loop_from_gains,
-    loop_gains,
-    poles_to_gains,
-    resolve_gains,
-    same_gains,
-    save_gains,
-    tune_mask,
-)
-from ._lie import (
-    RELATIVE_DEGREE,
-    LieDerivatives,
-    decoupling_terms,
-    flow_derivatives,
-    lie_derivatives,
-    lie_terms,
-    quadrotor_lie_derivatives,
-    relative_degree,
-)
-from ._metrics import MetricsAccumulator, decimated_steps, summary_table, wilson_interval
-from ._model import (
-    DISTURBANCE_NAMES,
-    INPUT_NAMES,
-    OUTPUT_NAMES,
-    STATE_NAMES,
-    STATE_UNITS,
-    QuadrotorParams,
-    controls_from_rotor_forces,
-    drift,
-    euler_rate_matrix,
-    euler_rate_matrix_inverse,
-    hover_state,
-    input_matrix,
-    output,
-    quadrotor_rhs,
-    rotor_forces,
-    rotor_matrix,
-)
-from ._montecarlo import (
-    build_case,
-    case_metrics,
-    merge_chunks,
-    read_results,
-    read_traces,
-    report,
-    run_cases,
-    run_study,
-    sample_inputs,
-    study_size,
-)
-from ._observer import HOSMObserver, ObserverState
-from ._plots import plot_overview, save_figure
-from ._reconstruction import reconstruct_state
-from ._references import AbstractReference, ConstantReference, SmoothReference, time_derivatives
-from ._scenarios import (
-    PAPER_DEFAULTS,
-    SCENARIOS,
-    paper_case,
-    paper_config,
-    paper_loop,
-    run_scenarios,
-    scenario_disturbance,
-    stack_cases,
-)
-from ._simulation import (
-    RK4,
-    STATUS_DIVERGED,
-    STATUS_NAMES,
-    STATUS_NAN,
-    STATUS_OK,
-    STATUS_SINGULAR,
-    STATUS_TILT,
-    Case,
-    ClosedLoop,
-    LoopState,
-    PlantArgs,
-    Signals,
-    SimulationConfig,
-    SimulationResult,
-    StepSummary,
-    control_step,
-    initial_state,
-    plant_dynamics,
-    plant_step,
-    simulate,
-    simulate_batch,
-    trajectory_nbytes,
-    true_output_derivatives,
-    wind_process,
-)
-from ._study import QUANTITIES, Study, load_study, parse_study
-from ._tuning import (
-    ESTIMATORS,
-    CaseMetrics,
-    ObjectiveWeights,
-    Tuner,
-    TuningProblem,
-    aggregate,
-    aggregate_weights,
-    batch_metrics,
-    batch_objective,
-    blend,
-    clip_rows,
-    constraint_penalty,
-    estimate_gradient,
-    held_out_table,
-    parse_tuning,
-    plot_convergence,
-    prepare_tuning_output,
-    projected_direction,
-    run_front,
-    run_metrics,
-    run_tuning,
-    split_indices,
-    study_batch,
-    tune_cma,
-    tune_gradient,
-    tune_random,
-    tuning_problem,
-    zeroth_order_samples,
-)
-from ._turbulence import DiscreteDryden, DrydenTurbulence, dryden_sample
+
+def __getattr__(name: str):
+    module = _MODULE_OF.get(name)
+    if module is None:
+        raise AttributeError(f"module 'hosmjax' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module, __name__), name)
+    globals()[name] = value  # once imported, an ordinary attribute
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))
+
+
+if TYPE_CHECKING:
+    from ._compile import COMPILER_OPTIONS, backend_compiler_options
+    from ._controller import (
+        ControllerGains,
+        hurwitz_coefficients,
+        inner_loop,
+        outer_loop,
+        poly_from_poles,
+        routh_parameters,
+        solve_decoupling,
+    )
+    from ._dataset import describe, read_dataset, trajectory_dataset, write_dataset
+    from ._differentiator import LevantDifferentiator, differentiate, standard_gains
+    from ._disturbances import (
+        AbstractDisturbance,
+        AerodynamicDrag,
+        ConstantDisturbance,
+        NoDisturbance,
+        StepDisturbance,
+        SumDisturbance,
+        SwitchedSinusoid,
+        paper_force_disturbance,
+        paper_moment_disturbance,
+    )
+    from ._gains import (
+        TunableGains,
+        describe_gains,
+        gains_record,
+        load_gains,
+        loop_from_gains,
+        loop_gains,
+        poles_to_gains,
+        resolve_gains,
+        same_gains,
+        save_gains,
+        tune_mask,
+    )
+    from ._lie import (
+        RELATIVE_DEGREE,
+        LieDerivatives,
+        decoupling_terms,
+        flow_derivatives,
+        lie_derivatives,
+        lie_terms,
+        quadrotor_lie_derivatives,
+        relative_degree,
+    )
+    from ._metrics import MetricsAccumulator, decimated_steps, summary_table, wilson_interval
+    from ._model import (
+        DISTURBANCE_NAMES,
+        INPUT_NAMES,
+        OUTPUT_NAMES,
+        STATE_NAMES,
+        STATE_UNITS,
+        QuadrotorParams,
+        controls_from_rotor_forces,
+        drift,
+        euler_rate_matrix,
+        euler_rate_matrix_inverse,
+        hover_state,
+        input_matrix,
+        output,
+        quadrotor_rhs,
+        rotor_forces,
+        rotor_matrix,
+    )
+    from ._montecarlo import (
+        build_case,
+        case_metrics,
+        merge_chunks,
+        read_results,
+        read_traces,
+        report,
+        run_cases,
+        run_study,
+        sample_inputs,
+        study_size,
+    )
+    from ._observer import HOSMObserver, ObserverState
+    from ._plots import plot_overview, save_figure
+    from ._reconstruction import reconstruct_state
+    from ._references import AbstractReference, ConstantReference, SmoothReference, time_derivatives
+    from ._scenarios import (
+        PAPER_DEFAULTS,
+        SCENARIOS,
+        paper_case,
+        paper_config,
+        paper_loop,
+        run_scenarios,
+        scenario_disturbance,
+        stack_cases,
+    )
+    from ._simulation import (
+        RK4,
+        STATUS_DIVERGED,
+        STATUS_NAMES,
+        STATUS_NAN,
+        STATUS_OK,
+        STATUS_SINGULAR,
+        STATUS_TILT,
+        Case,
+        ClosedLoop,
+        LoopState,
+        PlantArgs,
+        Signals,
+        SimulationConfig,
+        SimulationResult,
+        StepSummary,
+        control_step,
+        initial_state,
+        plant_dynamics,
+        plant_step,
+        simulate,
+        simulate_batch,
+        trajectory_nbytes,
+        true_output_derivatives,
+        wind_process,
+    )
+    from ._study import QUANTITIES, Study, load_study, parse_study
+    from ._tuning import (
+        ESTIMATORS,
+        CaseMetrics,
+        ObjectiveWeights,
+        Tuner,
+        TuningProblem,
+        aggregate,
+        aggregate_weights,
+        batch_metrics,
+        batch_objective,
+        blend,
+        clip_rows,
+        constraint_penalty,
+        estimate_gradient,
+        held_out_table,
+        parse_tuning,
+        plot_convergence,
+        prepare_tuning_output,
+        projected_direction,
+        run_front,
+        run_metrics,
+        run_tuning,
+        split_indices,
+        study_batch,
+        tune_cma,
+        tune_gradient,
+        tune_random,
+        tuning_problem,
+        zeroth_order_samples,
+    )
+    from ._turbulence import DiscreteDryden, DrydenTurbulence, dryden_sample
 
 __version__ = "0.1.0"
 

@@ -126,7 +126,8 @@ def _cmd_montecarlo(args) -> int:
             jax.distributed.initialize(**kw)
         except RuntimeError as exc:
             raise ValueError(
-                f'{exc} Importing hosmjax starts the backend: launch with `python -c "import '
+                f'{exc} JAX started its backend before jax.distributed.initialize(): launch '
+                f'with `python -c "import '
                 "jax; jax.distributed.initialize(); from hosmjax._cli import main; "
                 'main()" montecarlo ...` (see hosmjax._montecarlo)'
             ) from None
@@ -380,6 +381,9 @@ def main(argv: list[str] | None = None) -> int:
     anything else is a bug and shows its traceback."""
     args = build_parser().parse_args(argv)
     name = f"hosmjax {args.command}"
+    import jax
+
+    jax.config.update("jax_enable_x64", True)  # hosmjax computes in float64
     try:
         return args.func(args)
     except ValueError as exc:

@@ -44,6 +44,7 @@ from jaxtyping import Array, Bool, Float
 
 from ._gains import describe_gains
 from ._model import OUTPUT_NAMES
+from ._plots import colormap, new_figure
 from ._simulation import STATUS_NAMES
 from ._turbulence import KNOT, W20_KNOTS
 
@@ -328,12 +329,10 @@ def _fmt(v, name: str = ""):
 # --------------------------------------------------------------------------------------
 def plot_distributions(ds):
     """Histograms (top) and empirical CDFs (bottom) of the scalar metrics, ok cases."""
-    from ._plots import plt
-
     metrics = scalar_metrics(ds)
     ok = ds.status.values == 0
     n = len(metrics)
-    fig, axes = plt.subplots(2, n, figsize=(2.6 * n, 5), constrained_layout=True)
+    fig, axes = new_figure(2, n, figsize=(2.6 * n, 5))
     for j, (name, values) in enumerate(metrics.items()):
         v = values[ok]
         v = v[~np.isnan(v)]
@@ -353,15 +352,13 @@ def plot_distributions(ds):
 
 def plot_error_bands(traces, percentiles=(5, 25, 50, 75, 95)):
     """Percentile bands over the logged cases of $|e_{xyz}|$ against time."""
-    from ._plots import plt
-
     e = np.linalg.norm(traces.tracking_error.sel(output=["x0", "y0", "z0"]).values, axis=-1)
     t = traces.trace_time.values
     q = np.nanpercentile(e, percentiles, axis=0)
-    fig, ax = plt.subplots(figsize=(7, 3.5), constrained_layout=True)
+    fig, ax = new_figure(figsize=(7, 3.5))
     half = len(percentiles) // 2
     for i in range(half):  # the outer band lightest, each inner one darker
-        shade = plt.cm.Blues(0.25 + 0.45 * (i + 1) / half)
+        shade = colormap("Blues")(0.25 + 0.45 * (i + 1) / half)
         ax.fill_between(t, q[i], q[-1 - i], color=shade, lw=0,
                         label=f"p{percentiles[i]}-p{percentiles[-1 - i]}")  # fmt: skip
     ax.plot(t, q[half], color="navy", lw=1.2, label=f"p{percentiles[half]}")
@@ -375,15 +372,13 @@ def plot_error_bands(traces, percentiles=(5, 25, 50, 75, 95)):
 
 def plot_failure_map(ds, x: str, y: str, xi: int = 0, yi: int = 0):
     """Cases over two inputs (component `xi`/`yi` of vector inputs), failed ones in red."""
-    from ._plots import plt
-
     def comp(name, i):
         v = ds[name].values
         return v.reshape(v.shape[0], -1)[:, i] if v.ndim > 1 else v
 
     vx, vy = comp(x, xi), comp(y, yi)
     failed = ds.status.values != 0
-    fig, ax = plt.subplots(figsize=(5, 4.5), constrained_layout=True)
+    fig, ax = new_figure(figsize=(5, 4.5))
     ax.scatter(vx[~failed], vy[~failed], s=10, c="C2", label="ok")
     ax.scatter(vx[failed], vy[failed], s=14, c="C3", marker="x", label="failed")
     ax.set_xlabel(x + (f"[{xi}]" if ds[x].ndim > 1 else ""))

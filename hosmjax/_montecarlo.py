@@ -87,9 +87,19 @@ from ._gains import (
     loop_gains,
     same_gains,
 )
-from ._metrics import METRIC_DIMS, METRIC_UNITS, MetricsAccumulator, decimated_steps
+from ._metrics import (
+    METRIC_DIMS,
+    METRIC_UNITS,
+    MetricsAccumulator,
+    decimated_steps,
+    plot_distributions,
+    plot_error_bands,
+    plot_failure_map,
+    summary_table,
+)
 from ._model import DISTURBANCE_NAMES, OUTPUT_NAMES, QuadrotorParams, hover_state
 from ._observer import HOSMObserver
+from ._plots import save_figure
 from ._references import SmoothReference
 from ._simulation import (
     STATUS_NAMES,
@@ -853,9 +863,6 @@ def report(
     `NAME[i]` selects component `i` of a vector input, `map_input`), written as
     ``failure_map_X_Y`` so that maps over other inputs do not replace it. A study directory
     that cannot be written still gives its table, with a note instead of the plots."""
-    from ._metrics import plot_distributions, plot_error_bands, plot_failure_map, summary_table
-    from ._plots import plt, save_figure
-
     ds = read_results(out)
     table = summary_table(ds)
     if ds.attrs.get("partial"):
@@ -874,12 +881,10 @@ def report(
     rdir.mkdir(exist_ok=True)
     fig = plot_distributions(ds)
     paths += save_figure(fig, str(rdir / "distributions"))
-    plt.close(fig)
     tr = read_traces(out)
     if tr is not None and tr.case.size:
         fig = plot_error_bands(tr)
         paths += save_figure(fig, str(rdir / "error_bands"))
-        plt.close(fig)
     if axes is not None:
         (x, xi), (y, yi) = axes
         fig = plot_failure_map(ds, x, y, xi, yi)
@@ -887,7 +892,6 @@ def report(
             re.sub(r"[^A-Za-z0-9]+", "-", s).strip("-") for s in failure_map
         )
         paths += save_figure(fig, str(rdir / stem))
-        plt.close(fig)
     return table, paths
 
 

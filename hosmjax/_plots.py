@@ -1,16 +1,30 @@
-"""Plots of simulated datasets (matplotlib, headless)."""
+"""Plots of simulated datasets.
+
+Figures are `matplotlib.figure.Figure` objects made without pyplot (`new_figure`): no
+backend is chosen and no global state is touched, so importing hosmjax changes no
+matplotlib setting, plotting works headless, and a figure is freed when it is no longer
+referenced. Show one in a notebook by returning it, or save it with `save_figure`.
+"""
 
 from __future__ import annotations
 
 import matplotlib
-
-matplotlib.use("Agg")
-
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import xarray as xr  # noqa: E402
+import numpy as np
+import xarray as xr
+from matplotlib.figure import Figure
 
 OUTPUT_LABELS = {"x0": "$x_0$", "y0": "$y_0$", "z0": "$z_0$", "psi": r"$\psi$"}
+
+
+def new_figure(nrows: int = 1, ncols: int = 1, *, figsize=None, **subplots_kw):
+    """A figure (constrained layout) and its axes, `Figure.subplots(nrows, ncols, ...)`."""
+    fig = Figure(figsize=figsize, layout="constrained")
+    return fig, fig.subplots(nrows, ncols, **subplots_kw)
+
+
+def colormap(name: str):
+    """A registered matplotlib colour map by name."""
+    return matplotlib.colormaps[name]
 
 
 def thin(n: int, max_points: int = 2000) -> slice:
@@ -24,7 +38,7 @@ def plot_overview(ds: xr.Dataset, case=0, title: str | None = None):
     c = ds.isel(case=case) if isinstance(case, int) else ds.sel(case=case)
     t = c.time.values
     s = thin(t.size)
-    fig, axes = plt.subplots(2, 2, figsize=(10, 6.5), sharex=True, constrained_layout=True)
+    fig, axes = new_figure(2, 2, figsize=(10, 6.5), sharex=True)
     ax = axes[0, 0]
     for o in c.output.values:
         ax.plot(t[s], c.tracking_error.sel(output=o).values[s], label=OUTPUT_LABELS[o], lw=1)
@@ -59,11 +73,10 @@ def plot_overview(ds: xr.Dataset, case=0, title: str | None = None):
 
 
 def save_figure(fig, path_stem, formats=("png", "pdf"), dpi=150):
-    """Save `fig` as `path_stem.png` and `.pdf` and close it; returns the paths."""
+    """Save `fig` as `path_stem.png` and `.pdf`; returns the paths."""
     paths = []
     for fmt in formats:
         p = f"{path_stem}.{fmt}"
         fig.savefig(p, dpi=dpi)
         paths.append(p)
-    plt.close(fig)
     return paths

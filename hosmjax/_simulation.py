@@ -44,7 +44,7 @@ from ._observer import HOSMObserver, ObserverState
 from ._reconstruction import reconstruct_state
 from ._references import AbstractReference, SmoothReference
 from ._turbulence import DiscreteDryden, DrydenTurbulence
-from ._validation import check_choice, check_range
+from ._validation import check_choice, check_range, require_x64
 
 STATUS_OK = 0
 STATUS_DIVERGED = 1
@@ -649,7 +649,9 @@ def initial_state(
 ) -> LoopState:
     """The carry at $t = 0$: the case's plant state, the observer started from the
     noise-free initial measurement plus the case's estimate offsets, and the turbulence
-    state drawn from its stationary distribution."""
+    state drawn from its stationary distribution. Every simulation starts here: without
+    JAX's float64 mode it raises RuntimeError (`require_x64`)."""
+    require_x64()
     obs = loop.observer.init(output(case.x0), case.observer_offset, case.yaw_offset)
     wind0 = (
         jnp.zeros(5, jnp.float64)

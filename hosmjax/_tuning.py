@@ -97,6 +97,7 @@ from ._compile import backend_compiler_options
 from ._differentiator import SMOOTHING_MODES
 from ._gains import TUNABLE, TunableGains, save_gains, tune_mask
 from ._montecarlo import build_case, group_config, sample_inputs, study_differences
+from ._plots import new_figure, save_figure
 from ._simulation import (
     STATUS_OK,
     Case,
@@ -1234,16 +1235,20 @@ class TuningProblem:
         return dataclasses.replace(self.weights, chattering_limit=ratio * self.paper_chattering)
 
 
-def tuning_problem(path: str | Path, **overrides) -> TuningProblem:
-    """Read a tuning file (options overridden by keyword, None leaving one as it is) and build
-    its batches: training and validation cases from the study's seed, held-out cases from
-    another seed, spread evenly over the study's grid points."""
+def _read_tuning_file(path) -> str:
     try:
-        text = Path(path).read_text(encoding="utf-8")
+        return Path(path).read_text(encoding="utf-8")
     except OSError as exc:
         raise ValueError(f"cannot read the tuning file {path}: {exc.strerror or exc}") from None
     except UnicodeDecodeError:
         raise ValueError(f"the tuning file {path} is not UTF-8 text") from None
+
+
+def tuning_problem(path: str | Path, **overrides) -> TuningProblem:
+    """Read a tuning file (options overridden by keyword, None leaving one as it is) and build
+    its batches: training and validation cases from the study's seed, held-out cases from
+    another seed, spread evenly over the study's grid points."""
+    text = _read_tuning_file(path)
     opts, study = parse_tuning(text)
     for k, v in overrides.items():
         if v is not None:
@@ -1365,12 +1370,7 @@ def prepare_tuning_output(path: str | Path, out: str | Path, resume: bool = Fals
     run is refused unless `resume` (which requires the same tuning file, compared by value,
     and the same overrides, naming the keys that differ) or `force` (which removes it)."""
     out = Path(out)
-    try:
-        text = Path(path).read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ValueError(f"cannot read the tuning file {path}: {exc.strerror or exc}") from None
-    except UnicodeDecodeError:
-        raise ValueError(f"the tuning file {path} is not UTF-8 text") from None
+    text = _read_tuning_file(path)
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {str(out)!r} is not a directory")
     record = dict(tuning_file=text, overrides={k: v for k, v in overrides.items() if v is not None})
@@ -1472,9 +1472,7 @@ def run_front(path: str | Path, out: str | Path, *, ratios=None, progress: bool 
 def plot_convergence(histories: dict[str, list[dict]], stem) -> list[str]:
     """Exact training objective (best so far) and validation objective of each method,
     against wall time and against closed-loop batch simulations."""
-    from ._plots import plt, save_figure
-
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8), constrained_layout=True)
+    fig, axes = new_figure(1, 3, figsize=(13, 3.8))
     for name, hist in histories.items():
         train = np.minimum.accumulate([r["train"] for r in hist])
         for ax, xkey in ((axes[0], "wall"), (axes[1], "sims")):
@@ -1498,9 +1496,7 @@ def plot_convergence(histories: dict[str, list[dict]], stem) -> list[str]:
 def plot_front(points: list[dict], stem) -> list[str]:
     """Held-out p95 RMS tracking error against the mean chattering (over the paper's), per
     method, one point per chattering budget."""
-    from ._plots import plt, save_figure
-
-    fig, ax = plt.subplots(figsize=(6, 4.2), constrained_layout=True)
+    fig, ax = new_figure(figsize=(6, 4.2))
     names = [r["design"] for r in points[0]["held_out"]]
     for name in names:
         rows = [next(r for r in p["held_out"] if r["design"] == name) for p in points]

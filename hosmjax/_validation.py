@@ -10,6 +10,15 @@ import jax
 import numpy as np
 
 
+def require_x64() -> None:
+    """Raise RuntimeError unless JAX's float64 mode is on (see the package docstring)."""
+    if not jax.config.jax_enable_x64:
+        raise RuntimeError(
+            "hosmjax computes in float64: run jax.config.update(\"jax_enable_x64\", True) (or "
+            "set JAX_ENABLE_X64=1) before creating arrays"
+        )
+
+
 def is_concrete(value) -> bool:
     """True when `value` holds data (not a JAX tracer)."""
     return not isinstance(value, jax.core.Tracer)

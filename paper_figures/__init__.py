@@ -62,6 +62,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.readme_copies and (args.quick or args.gains):
         parser.error("--readme-copies refreshes the README's figures of the paper's gains at "
                      "full length; drop --quick and --gains, or drop --readme-copies")  # fmt: skip
+    import jax
+
+    jax.config.update("jax_enable_x64", True)  # hosmjax computes in float64
     t_start = time.perf_counter()
 
     def log(msg):

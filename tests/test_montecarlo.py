@@ -406,3 +406,37 @@ def test_report_of_a_read_only_study_still_gives_its_table(reference, monkeypatc
     table, paths = report(out)
     assert "failure rate 3/6" in table and "not writable" in table and "--no-plots" in table
     assert paths == []
+
+
+@pytest.mark.slow  # two processes, each compiling the chunk program
+def test_montecarlo_interrupted_by_sigint_resumes_to_the_same_study(reference, tmp_path):
+    """Ctrl-C (SIGINT) to a running `hosmjax montecarlo` once its first chunk is on disk:
+    exit 130 with the way to go on and no traceback, the finished chunks kept, and
+    `--resume` ends with the study of an uninterrupted run."""
+    import signal
+    import time
+
+    _, ref = reference
+    (tmp_path / "study.toml").write_text(STUDY)
+    out = tmp_path / "run"
+    args = ["montecarlo", str(tmp_path / "study.toml"), "--out", str(out), "--chunk-size", "1",
+            "--no-progress", "--no-plots"]  # fmt: skip
+    env = _env(tmp_path)
+    p = subprocess.Popen([sys.executable, "-m", "hosmjax", *args], env=env,
+                         stderr=subprocess.PIPE)  # fmt: skip
+    deadline = time.time() + 300
+    while p.poll() is None and time.time() < deadline:
+        if list((out / "chunks").glob("cases_*.nc")):
+            break
+        time.sleep(0.02)
+    assert p.poll() is None, "the study ended before it could be interrupted"
+    p.send_signal(signal.SIGINT)
+    err = p.communicate(timeout=120)[1].decode()
+    assert p.returncode == 130, err[-2000:]
+    assert "interrupted" in err and "--resume" in err and "Traceback" not in err
+    kept = sorted(f.name for f in (out / "chunks").glob("cases_*.nc"))
+    assert kept and not (out / "results.nc").exists()
+    r = subprocess.run([sys.executable, "-m", "hosmjax", *args, "--resume"], env=env,
+                       capture_output=True)  # fmt: skip
+    assert r.returncode == 0, r.stderr.decode()[-2000:]
+    _assert_same_study(read_results(out), ref)

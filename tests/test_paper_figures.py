@@ -19,10 +19,12 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _git_status() -> str | None:
-    """The checkout's `git status` (None outside a git checkout)."""
+    """`git status` of the checkout's figure script, docs and README, the places a figure
+    run could write besides its --out (None outside a git checkout)."""
     try:
-        return subprocess.run(["git", "status", "--porcelain", "--untracked-files=all"],
-                              cwd=ROOT, capture_output=True, text=True, check=True).stdout
+        return subprocess.run(["git", "status", "--porcelain", "--untracked-files=all", "--",
+                               "paper_figures", "docs", "README.md", "sweeps"], cwd=ROOT,
+                              capture_output=True, text=True, check=True).stdout  # fmt: skip
     except (OSError, subprocess.CalledProcessError):
         return None
 

@@ -302,3 +302,31 @@ def test_trajectory_nbytes_is_the_logged_trajectory():
     assert hj.trajectory_nbytes(loop, case, cfg) == got
     longer = hj.SimulationConfig(dt=1e-2, duration=1.0, log_every=5)
     assert hj.trajectory_nbytes(loop, case, longer) == 2 * got
+
+
+X64_PROBE = """
+import jax
+import hosmjax as hj
+assert not jax.config.jax_enable_x64, "importing hosmjax switched on float64"
+try:
+    hj.simulate_batch(hj.paper_loop(), hj.stack_cases([hj.paper_case("a")]),
+                      hj.SimulationConfig(dt=1e-2, duration=0.1, log_every=1))
+except RuntimeError as exc:
+    assert "jax_enable_x64" in str(exc), exc
+    print("refused")
+"""
+
+
+def test_import_changes_no_setting_and_float32_runs_are_refused():
+    """Importing hosmjax leaves JAX's float64 mode as it was (off by default), and a
+    simulation started without it is refused with the way to switch it on, not run in
+    float32 (a fresh process: the test session runs with float64 on)."""
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "JAX_ENABLE_X64"}
+    p = subprocess.run([sys.executable, "-c", X64_PROBE], capture_output=True, text=True,
+                       env=env, check=False)  # fmt: skip
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert p.stdout.strip() == "refused"

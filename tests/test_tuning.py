@@ -311,15 +311,10 @@ def test_run_tuning_writes_every_method_as_it_finishes(tmp_path):
     """The whole study on a tiny file: one gradient step, one CMA-ES generation, one random
     batch; every method's gains and history are on disk, the held-out table has every design,
     and the gains read back give finite, positive observer gains."""
-    text = (STUDY.replace("duration = 8.0", "duration = 0.3")
-            .replace("settle_time = 2.0", "settle_time = 0.1")
-            .replace("cases = 96 ", "cases = 4 ")
-            .replace("train_cases = 128", "train_cases = 2")
-            .replace("valid_cases = 64", "valid_cases = 2")
-            .replace("test_cases = 256", "test_cases = 2")
-            .replace("settle = 2.0", "settle = 0.1")
-            .replace("budget_s = 300.0", "budget_s = 0.001"))  # fmt: skip
-    assert "duration = 0.3" in text and "train_cases = 2" in text and "cases = 4 " in text
+    from tests.test_cli import _tiny_tuning
+
+    text = _tiny_tuning(tmp_path).read_text().replace("budget_s = 300.0", "budget_s = 0.001")
+    assert "budget_s = 0.001" in text
     path = tmp_path / "tiny.toml"
     path.write_text(text)
     out = tmp_path / "out"

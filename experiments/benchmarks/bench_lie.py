@@ -30,6 +30,8 @@ import numpy as np
 
 import hosmjax as hj
 
+jax.config.update("jax_enable_x64", True)  # hosmjax computes in float64
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "tests"))
 from symbolic_quadrotor import symbolic_lie_terms  # noqa: E402  (the test's derivation)
 

@@ -25,6 +25,8 @@ import numpy as np
 import hosmjax as hj
 from hosmjax import _simulation as sim  # the loop's internals, measured one by one
 
+jax.config.update("jax_enable_x64", True)  # hosmjax computes in float64
+
 
 def _states(n: int, seed: int = 0):
     rng = np.random.default_rng(seed)

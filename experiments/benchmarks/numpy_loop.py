@@ -726,6 +726,9 @@ def main(argv=None):
     a = p.parse_args(argv)
     check = None
     if not a.no_check:
+        import jax
+
+        jax.config.update("jax_enable_x64", True)  # hosmjax computes in float64
         check = check_against_hosmjax(a.check_cases, a.check_duration)
         print(
             f"agreement with hj.simulate_batch (N={check['n_cases']}, {check['n_steps']} "

@@ -54,6 +54,8 @@ from jax.sharding import Mesh, PartitionSpec  # noqa: E402
 
 import hosmjax as hj  # noqa: E402
 
+jax.config.update("jax_enable_x64", True)  # hosmjax computes in float64
+
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(HERE.parents[1]))
