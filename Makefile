@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 figures: $(STAMP)
-	$(PY) -m paper_figures --out paper_figures/out --readme-copies
+	$(PY) -m paper_figures --out paper_figures/out --readme-copies --force
 
 test: $(STAMP)
 	$(PY) -m pytest -q -m "not slow"
@@ -26,7 +26,7 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff check hosmjax tests experiments paper_figures
 
 bench: $(STAMP)
-	$(PY) -m hosmjax bench
+	$(PY) -m hosmjax bench --force
 
 clean:
 	rm -rf $(VENV)

@@ -108,6 +108,7 @@ def _cmd_figures(args) -> int:
     from paper_figures import main as figures_main
 
     argv = ["--out", args.out] + (["--quick"] if args.quick else [])
+    argv += ["--force"] if args.force else []
     return figures_main(argv + (["--gains", args.gains] if args.gains else []))
 
 
@@ -230,6 +231,8 @@ def _cmd_bench(args) -> int:
             "bench: experiments/benchmarks/suite.py not found; run from a checkout of the "
             "hosmjax repository"
         )
+    if Path(args.out).exists() and not args.force:
+        raise ValueError(f"--out {args.out!r} exists; pass --force to overwrite it")
     env = dict(os.environ)
     if "xla_force_host_platform_device_count" not in env.get("XLA_FLAGS", ""):
         n = args.devices or os.cpu_count() or 1
@@ -313,6 +316,8 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--out", default="paper_figures/out")
     f.add_argument("--quick", action="store_true", help="short horizon (smoke test)")
     f.add_argument("--gains", default=None, help="gains JSON written by `hosmjax tune`")
+    f.add_argument("--force", action="store_true",
+                   help="overwrite the figures and datasets of an earlier run in --out")
     f.set_defaults(func=_cmd_figures)
 
     mc = sub.add_parser("montecarlo", help="run (or resume) a Monte Carlo study from a TOML file")
@@ -344,6 +349,7 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser("bench", help="benchmark suite: throughput, stages, NumPy yardstick")
     b.add_argument("--out", default="experiments/benchmarks/results/suite.json")
     b.add_argument("--quick", action="store_true", help="small sizes (smoke run)")
+    b.add_argument("--force", action="store_true", help="overwrite an existing --out")
     b.add_argument("--devices", type=int, default=None, help="host devices (default: cores)")
     b.add_argument("--sizes", type=int, nargs="+", default=None, help="batch sizes N")
     b.add_argument(

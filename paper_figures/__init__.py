@@ -43,6 +43,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also refresh paper_figures/figures/ and FIGURES.md (make figures)")
     p.add_argument("--gains", default=None,
                    help="gains JSON written by `hosmjax tune` (default: the paper's gains)")
+    p.add_argument("--force", action="store_true",
+                   help="overwrite the figures and datasets of an earlier run in --out")
     return p
 
 
@@ -78,6 +80,10 @@ def main(argv: list[str] | None = None) -> int:
 
     out = Path(args.out)
     data = out / "data"
+    earlier = [p.name for p in (out / "claims.md", data) if p.exists()]
+    if earlier and not (args.force or args.redraw):
+        parser.error(f"{out} holds an earlier run ({', '.join(earlier)}); pass --force to "
+                     "overwrite it, --redraw to redraw it, or another --out")  # fmt: skip
     if args.redraw:
         log(f"reading the saved datasets from {out}")
         missing = [str(data / f"{b}.nc") for b in BATCHES if not (data / f"{b}.nc").is_file()]
