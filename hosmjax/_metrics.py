@@ -381,8 +381,12 @@ def plot_failure_map(ds, x: str, y: str, xi: int = 0, yi: int = 0):
     fig, ax = new_figure(figsize=(5, 4.5))
     ax.scatter(vx[~failed], vy[~failed], s=10, c="C2", label="ok")
     ax.scatter(vx[failed], vy[failed], s=14, c="C3", marker="x", label="failed")
-    ax.set_xlabel(x + (f"[{xi}]" if ds[x].ndim > 1 else ""))
-    ax.set_ylabel(y + (f"[{yi}]" if ds[y].ndim > 1 else ""))
+    def label(name, i):
+        unit = ds[name].attrs.get("units")
+        return name + (f"[{i}]" if ds[name].ndim > 1 else "") + (f" [{unit}]" if unit else "")
+
+    ax.set_xlabel(label(x, xi))
+    ax.set_ylabel(label(y, yi))
     ax.set_title(f"failures: {int(failed.sum())}/{failed.size}")
     ax.legend(fontsize=8)
     return fig

@@ -504,11 +504,6 @@ def plan_chunks(study: Study, chunk_size: int) -> list[tuple[int, int]]:
     return out
 
 
-def _group_steps(study: Study) -> list[int]:
-    """The control periods of a case of each compiled group."""
-    return [group_config(g).n_steps for g in study.groups()]
-
-
 def study_size(study: Study, chunk_size: int = 256) -> dict:
     """The size of `study` from its counts alone (nothing is planned or run): `cases`,
     `chunks` (of `chunk_size`), `case_steps` (control periods summed over the cases),
@@ -516,21 +511,20 @@ def study_size(study: Study, chunk_size: int = 256) -> dict:
     value of each case) and `traces_bytes` (the logged tracking errors of `study.log_cases`
     cases)."""
     per = study.cases_per_group
-    steps = _group_steps(study)
+    configs = [group_config(g) for g in study.groups()]
     dims = lambda ds: int(np.prod([len(COORDS[d]) for d in ds]))  # noqa: E731
     values = (
         sum(dims(d) for d in METRIC_DIMS.values())
         + sum(dims(BY_NAME[n].dims) for n in study.dynamic_names)
         + len(study.static_names) + 2  # the static inputs, the case index and grid point
     )  # fmt: skip
-    logs = [group_config(g).n_logs for g in study.groups()]
     log_cases = min(study.log_cases, study.n_cases)
     return dict(
         cases=study.n_cases,
         chunks=study.n_static_points * -(-per // chunk_size),
-        case_steps=per * sum(steps),
+        case_steps=per * sum(c.n_steps for c in configs),
         results_bytes=8 * values * study.n_cases,
-        traces_bytes=8 * 4 * log_cases * max(logs),
+        traces_bytes=8 * 4 * log_cases * max(c.n_logs for c in configs),
     )
 
 
@@ -582,6 +576,14 @@ def check_gains(out: Path, recorded: dict | None, gains: dict | None) -> None:
     )
 
 
+def value_differences(a: dict, b: dict, prefix: str = "") -> list[str]:
+    """The keys whose values differ between two flat dicts, each as
+    `PREFIXkey (old -> new)` (`(unset)` for a missing one)."""
+    missing = object()
+    return [f"{prefix}{k} ({a.get(k, '(unset)')!r} -> {b.get(k, '(unset)')!r})"
+            for k in sorted(set(a) | set(b)) if a.get(k, missing) != b.get(k, missing)]  # fmt: skip
+
+
 def study_differences(old: str, new: str) -> list[str]:
     """The dotted keys whose values differ between two study files (comments, layout and
     key order do not count), each as `key (old -> new)`."""
@@ -595,10 +597,7 @@ def study_differences(old: str, new: str) -> list[str]:
                 out[prefix + k] = v
         return out
 
-    a, b = flat(tomllib.loads(old)), flat(tomllib.loads(new))
-    missing = object()
-    return [f"{k} ({a.get(k, '(unset)')!r} -> {b.get(k, '(unset)')!r})"
-            for k in sorted(set(a) | set(b)) if a.get(k, missing) != b.get(k, missing)]  # fmt: skip
+    return value_differences(flat(tomllib.loads(old)), flat(tomllib.loads(new)))
 
 
 def prepare_output(
@@ -718,7 +717,7 @@ def run_study(
     todo = [m for a, b in mine for m in _missing(a, b, done)]
     n_done_mine = sum(b - a for a, b in mine) - sum(b - a for a, b in todo)
     bar = _progress(progress and pid == 0, sum(b - a for a, b in mine), n_done_mine)
-    steps = _group_steps(study)
+    steps = [group_config(g).n_steps for g in study.groups()]  # per case of each group
     case_steps = lambda a, b: (b - a) * steps[a // study.cases_per_group]  # noqa: E731
     for c, (a, b) in enumerate(todo):
         t_chunk = time.perf_counter()

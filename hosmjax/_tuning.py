@@ -96,7 +96,13 @@ from jaxtyping import Array, Float
 from ._compile import backend_compiler_options
 from ._differentiator import SMOOTHING_MODES
 from ._gains import TUNABLE, TunableGains, save_gains, tune_mask
-from ._montecarlo import build_case, group_config, sample_inputs, study_differences
+from ._montecarlo import (
+    build_case,
+    group_config,
+    sample_inputs,
+    study_differences,
+    value_differences,
+)
 from ._plots import new_figure, save_figure
 from ._simulation import (
     STATUS_OK,
@@ -559,7 +565,7 @@ def _linesearch_value(v, cases, inv, tuner, template, frozen):
     return tuner.exact_loss(_combine(template, frozen, v), cases) * inv
 
 
-def _update_program(opt, tuner, template, frozen, v, state, g, value, cases, inv):
+def _update_program(tuner, template, frozen, opt, v, state, g, value, cases, inv):
     # The optimiser sees the objective over its starting value (`inv` = 1 / J_0): its steps
     # are then free of the objective's units, as the log-gain coordinates are. optax mixes
     # its int32 counters with floats: standard promotion there even when the caller runs
@@ -770,8 +776,7 @@ def tune_gradient(
         return ev.run(_estimate_program, v, key, w, cases, which, sigma, clip, margin)
 
     def update(v, state, g, value, cases, inv):
-        return _compiled(_update_program)(opt, tuner, ev.template, ev.frozen, v, state, g, value,
-                                          cases, inv)  # fmt: skip
+        return ev.run(_update_program, opt, v, state, g, value, cases, inv)
 
     def case_values(v, cases):
         return ev.run(_case_values_program, v, cases)
@@ -1292,7 +1297,8 @@ def run_methods(problem: TuningProblem, *, weights: ObjectiveWeights | None = No
     """Tune by every method of the problem's options, each for the same wall-time budget,
     and compare them with the paper's gains on the held-out cases (exact loop). With `out`,
     each method's gains (`gains_METHOD.json`) and history (`history_METHOD.json`) are
-    written as soon as it finishes, and its state after every iteration to
+    written as soon as it finishes (the paper's gains, `gains_paper.json`, at the end), and
+    its state after every iteration to
     `checkpoint_METHOD.pkl` (the `checkpoint` of `tune_gradient`); a method whose checkpoint
     exists continues from it (a finished one returns its result at once), so a rerun into
     the same `out` loses nothing of an interrupted one."""
@@ -1340,6 +1346,8 @@ def run_methods(problem: TuningProblem, *, weights: ObjectiveWeights | None = No
         return batch_metrics(g.apply(base), cases, problem.config, o["settle"], None, False)
 
     designs = {"paper": TunableGains.paper(), **{m: r["gains"] for m, r in runs.items()}}
+    if out is not None:  # the methods' were written as each finished
+        save_gains(designs["paper"], out / "gains_paper.json")
     metrics = {name: evaluate(g, problem.base, problem.test) for name, g in designs.items()}
     rows, md = held_out_table(metrics)
     w = weights or problem.weights
@@ -1387,9 +1395,7 @@ def prepare_tuning_output(path: str | Path, out: str | Path, resume: bool = Fals
                              "over")  # fmt: skip
         old = json.loads((out / RUN_FILE).read_text())
         changed = study_differences(old["tuning_file"], text)
-        a, b = old["overrides"], record["overrides"]
-        changed += [f"--{k} ({a.get(k, '(unset)')!r} -> {b.get(k, '(unset)')!r})"
-                    for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]  # fmt: skip
+        changed += value_differences(old["overrides"], record["overrides"], prefix="--")
         if changed:
             raise ValueError(
                 f"{out} holds a different tuning run: {', '.join(changed[:5])}"
@@ -1415,8 +1421,6 @@ def run_tuning(path: str | Path, out: str | Path, *, progress: bool = True, resu
     problem = tuning_problem(path, **overrides)
     setup_s = time.perf_counter() - t0
     result = run_methods(problem, progress=progress, out=out)
-    for name, g in result["designs"].items():
-        save_gains(g, out / f"gains_{name}.json")
     summary = _summary(problem, result, setup_s, time.perf_counter() - t0)
     (out / "tuning.json").write_text(json.dumps(summary, indent=1))
     (out / "comparison.md").write_text(result["table"] + "\n")
@@ -1457,8 +1461,6 @@ def run_front(path: str | Path, out: str | Path, *, ratios=None, progress: bool 
             print(f"chattering budget {r:g}x the paper's", flush=True)
         t0 = time.perf_counter()
         result = run_methods(problem, weights=problem.with_ratio(r), progress=progress, out=sub)
-        for name, g in result["designs"].items():
-            save_gains(g, sub / f"gains_{name}.json")
         (sub / "comparison.md").write_text(result["table"] + "\n")
         summary = _summary(problem, result, 0.0, time.perf_counter() - t0)
         (sub / "tuning.json").write_text(json.dumps(summary, indent=1))

@@ -190,12 +190,10 @@ def test_tune_interrupted_by_sigint_resumes_to_the_same_gains(tmp_path):
     checkpointed): exit 130 with the way to go on; `--resume` then ends with the gains file
     of an uninterrupted run, byte for byte."""
     import pickle
-    import signal
     import subprocess
     import sys
-    import time
 
-    from tests.test_montecarlo import _env
+    from tests.test_montecarlo import _env, interrupt_when
 
     path = _tiny_tuning(tmp_path)
     env = _env(tmp_path)
@@ -204,20 +202,16 @@ def test_tune_interrupted_by_sigint_resumes_to_the_same_gains(tmp_path):
     ref = subprocess.run([*cmd, "--out", str(tmp_path / "ref")], env=env, capture_output=True)
     assert ref.returncode == 0, ref.stderr.decode()[-2000:]
     out = tmp_path / "run"
-    p = subprocess.Popen([*cmd, "--out", str(out)], env=env, stderr=subprocess.PIPE)
     ckpt = out / "checkpoint_gradient.pkl"
-    deadline = time.time() + 600
-    while time.time() < deadline and p.poll() is None:
+
+    def first_iteration_saved():
         try:
-            if len(pickle.loads(ckpt.read_bytes())["history"]) >= 2:
-                break
+            return len(pickle.loads(ckpt.read_bytes())["history"]) >= 2
         except (OSError, EOFError, pickle.UnpicklingError, KeyError):
-            pass
-        time.sleep(0.05)
-    assert p.poll() is None, "the run ended before it could be interrupted"
-    p.send_signal(signal.SIGINT)
-    err = p.communicate(timeout=120)[1].decode()
-    assert p.returncode == 130, err[-2000:]
+            return False
+
+    code, err = interrupt_when([*cmd, "--out", str(out)], env, first_iteration_saved)
+    assert code == 130, err[-2000:]
     assert "interrupted" in err and "--resume" in err and "Traceback" not in err
     assert not (out / "gains_gradient.json").exists()
     resumed = subprocess.run([*cmd, "--out", str(out), "--resume"], env=env,

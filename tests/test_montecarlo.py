@@ -80,6 +80,22 @@ def tuned_run(tmp_path_factory, study):
     return path, d / "run", ds
 
 
+def interrupt_when(cmd, env, ready, timeout=600.0):
+    """Run `cmd`, send it SIGINT (Ctrl-C) once `ready()` holds, and return its exit code and
+    standard error."""
+    import signal
+    import time
+
+    p = subprocess.Popen(cmd, env=env, stderr=subprocess.PIPE)
+    deadline = time.time() + timeout
+    while p.poll() is None and time.time() < deadline and not ready():
+        time.sleep(0.02)
+    assert p.poll() is None, "the command ended before it could be interrupted"
+    p.send_signal(signal.SIGINT)
+    err = p.communicate(timeout=120)[1].decode()
+    return p.returncode, err
+
+
 def _env(tmp, devices=1):
     env = dict(os.environ)
     env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
@@ -413,26 +429,15 @@ def test_montecarlo_interrupted_by_sigint_resumes_to_the_same_study(reference, t
     """Ctrl-C (SIGINT) to a running `hosmjax montecarlo` once its first chunk is on disk:
     exit 130 with the way to go on and no traceback, the finished chunks kept, and
     `--resume` ends with the study of an uninterrupted run."""
-    import signal
-    import time
-
     _, ref = reference
     (tmp_path / "study.toml").write_text(STUDY)
     out = tmp_path / "run"
     args = ["montecarlo", str(tmp_path / "study.toml"), "--out", str(out), "--chunk-size", "1",
             "--no-progress", "--no-plots"]  # fmt: skip
     env = _env(tmp_path)
-    p = subprocess.Popen([sys.executable, "-m", "hosmjax", *args], env=env,
-                         stderr=subprocess.PIPE)  # fmt: skip
-    deadline = time.time() + 300
-    while p.poll() is None and time.time() < deadline:
-        if list((out / "chunks").glob("cases_*.nc")):
-            break
-        time.sleep(0.02)
-    assert p.poll() is None, "the study ended before it could be interrupted"
-    p.send_signal(signal.SIGINT)
-    err = p.communicate(timeout=120)[1].decode()
-    assert p.returncode == 130, err[-2000:]
+    code, err = interrupt_when([sys.executable, "-m", "hosmjax", *args], env,
+                               lambda: any((out / "chunks").glob("cases_*.nc")))  # fmt: skip
+    assert code == 130, err[-2000:]
     assert "interrupted" in err and "--resume" in err and "Traceback" not in err
     kept = sorted(f.name for f in (out / "chunks").glob("cases_*.nc"))
     assert kept and not (out / "results.nc").exists()
