@@ -128,6 +128,11 @@ _EXPORTS = {
         "SmoothReference",
         "time_derivatives",
     ),
+    "._solvers": (
+        "AbstractUnrolledERK",
+        "RK4",
+        "UnrolledRK4",
+    ),
     "._scenarios": (
         "PAPER_DEFAULTS",
         "SCENARIOS",
@@ -139,7 +144,6 @@ _EXPORTS = {
         "stack_cases",
     ),
     "._simulation": (
-        "RK4",
         "STATUS_DIVERGED",
         "STATUS_NAMES",
         "STATUS_NAN",
@@ -315,7 +319,6 @@ if TYPE_CHECKING:
         stack_cases,
     )
     from ._simulation import (
-        RK4,
         STATUS_DIVERGED,
         STATUS_NAMES,
         STATUS_NAN,
@@ -340,6 +343,7 @@ if TYPE_CHECKING:
         true_output_derivatives,
         wind_process,
     )
+    from ._solvers import RK4, AbstractUnrolledERK, UnrolledRK4
     from ._study import QUANTITIES, Study, load_study, parse_study
     from ._tuning import (
         ESTIMATORS,
@@ -378,6 +382,7 @@ __version__ = "0.1.0"
 __all__ = [
     "AbstractDisturbance",
     "AbstractReference",
+    "AbstractUnrolledERK",
     "AerodynamicDrag",
     "COMPILER_OPTIONS",
     "Case",
@@ -427,6 +432,7 @@ __all__ = [
     "TunableGains",
     "Tuner",
     "TuningProblem",
+    "UnrolledRK4",
     "aggregate",
     "aggregate_weights",
     "backend_compiler_options",

@@ -24,7 +24,6 @@ import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jaxtyping import Array, Float, Int
 
 from ._compile import backend_compiler_options
@@ -43,6 +42,7 @@ from ._model import (
 from ._observer import HOSMObserver, ObserverState
 from ._reconstruction import reconstruct_state
 from ._references import AbstractReference, SmoothReference
+from ._solvers import RK4
 from ._turbulence import DiscreteDryden, DrydenTurbulence
 from ._validation import check_choice, check_range, require_x64
 
@@ -55,29 +55,6 @@ STATUS_NAMES = ("ok", "diverged", "singular", "tilt_limit", "nan")
 
 DERIVATIVE_SOURCES = ("observer", "true", "finite_difference")
 INNER_STATES = ("reconstructed", "true")
-
-
-# --------------------------------------------------------------------------------------
-# Solver
-# --------------------------------------------------------------------------------------
-_rk4_tableau = diffrax.ButcherTableau(
-    a_lower=(np.array([0.5]), np.array([0.0, 0.5]), np.array([0.0, 0.0, 1.0])),
-    b_sol=np.array([1 / 6, 1 / 3, 1 / 3, 1 / 6]),
-    b_error=np.array([1 / 6 - 1.0, 1 / 3, 1 / 3, 1 / 6]),
-    c=np.array([0.5, 0.5, 1.0]),
-)
-
-
-class RK4(diffrax.AbstractERK):
-    """The classical fourth-order Runge-Kutta method as a diffrax Butcher tableau (diffrax has
-    no built-in classical RK4); its embedded error estimate is against explicit Euler."""
-
-    tableau = _rk4_tableau
-    interpolation_cls = diffrax.ThirdOrderHermitePolynomialInterpolation.from_k
-
-    def order(self, terms):
-        del terms
-        return 4
 
 
 def _default_solver() -> RK4:
@@ -281,7 +258,9 @@ class SimulationConfig(eqx.Module):
     - `log_every` $\ge 1$: log one sample every `log_every` steps (default 10).
     - `solver`: a diffrax solver for the plant over each period (default
       `RK4(scan_kind="bounded")`: its stage loop is differentiable in forward and reverse
-      mode, and costs no more than the other kinds in the loop).
+      mode, and costs no more than the other kinds in the loop). `UnrolledRK4()` takes
+      the same steps to rounding with its stages written out: faster forward, slower in
+      reverse mode (see the benchmark's documentation).
     - `substeps` $\ge 1$: plant steps per control period (default 1).
     """
 
