@@ -23,6 +23,12 @@ _EXPORTS = {
         "COMPILER_OPTIONS",
         "backend_compiler_options",
     ),
+    "._compare": (
+        "compare_report",
+        "comparison_rows",
+        "parse_compare",
+        "run_compare",
+    ),
     "._controller": (
         "ControllerGains",
         "hurwitz_coefficients",
@@ -110,7 +116,9 @@ _EXPORTS = {
         "report",
         "run_cases",
         "run_study",
+        "local_device_count",
         "sample_inputs",
+        "start_distributed",
         "study_size",
     ),
     "._observer": (
@@ -128,12 +136,25 @@ _EXPORTS = {
         "SmoothReference",
         "time_derivatives",
     ),
+    "._sources": (
+        "AbstractDerivativeSource",
+        "FiniteDifferences",
+        "TrueDerivatives",
+    ),
+    "._linear_observers": (
+        "ExtendedStateObserver",
+        "HighGainObserver",
+        "LinearObserverState",
+    ),
     "._solvers": (
         "AbstractUnrolledERK",
         "RK4",
         "UnrolledRK4",
     ),
     "._scenarios": (
+        "SCENARIO_TITLES",
+        "DERIVATIVE_SOURCES",
+        "derivative_source",
         "PAPER_DEFAULTS",
         "SCENARIOS",
         "paper_case",
@@ -227,6 +248,7 @@ def __dir__() -> list[str]:
 
 
 if TYPE_CHECKING:
+    from ._compare import compare_report, comparison_rows, parse_compare, run_compare
     from ._compile import COMPILER_OPTIONS, backend_compiler_options
     from ._controller import (
         ControllerGains,
@@ -273,6 +295,7 @@ if TYPE_CHECKING:
         quadrotor_lie_derivatives,
         relative_degree,
     )
+    from ._linear_observers import ExtendedStateObserver, HighGainObserver, LinearObserverState
     from ._metrics import MetricsAccumulator, decimated_steps, summary_table, wilson_interval
     from ._model import (
         DISTURBANCE_NAMES,
@@ -295,6 +318,7 @@ if TYPE_CHECKING:
     from ._montecarlo import (
         build_case,
         case_metrics,
+        local_device_count,
         merge_chunks,
         read_results,
         read_traces,
@@ -302,6 +326,7 @@ if TYPE_CHECKING:
         run_cases,
         run_study,
         sample_inputs,
+        start_distributed,
         study_size,
     )
     from ._observer import HOSMObserver, ObserverState
@@ -309,8 +334,11 @@ if TYPE_CHECKING:
     from ._reconstruction import reconstruct_state
     from ._references import AbstractReference, ConstantReference, SmoothReference, time_derivatives
     from ._scenarios import (
+        DERIVATIVE_SOURCES,
         PAPER_DEFAULTS,
+        SCENARIO_TITLES,
         SCENARIOS,
+        derivative_source,
         paper_case,
         paper_config,
         paper_loop,
@@ -344,6 +372,7 @@ if TYPE_CHECKING:
         wind_process,
     )
     from ._solvers import RK4, AbstractUnrolledERK, UnrolledRK4
+    from ._sources import AbstractDerivativeSource, FiniteDifferences, TrueDerivatives
     from ._study import QUANTITIES, Study, load_study, parse_study
     from ._tuning import (
         ESTIMATORS,
@@ -377,9 +406,10 @@ if TYPE_CHECKING:
     )
     from ._turbulence import DiscreteDryden, DrydenTurbulence, dryden_sample
 
-__version__ = "0.1.0"
+from ._version import __version__ as __version__  # noqa: E402  (no JAX: it stays light)
 
 __all__ = [
+    "AbstractDerivativeSource",
     "AbstractDisturbance",
     "AbstractReference",
     "AbstractUnrolledERK",
@@ -391,14 +421,19 @@ __all__ = [
     "ConstantDisturbance",
     "ConstantReference",
     "ControllerGains",
+    "DERIVATIVE_SOURCES",
     "DISTURBANCE_NAMES",
     "DiscreteDryden",
     "DrydenTurbulence",
     "ESTIMATORS",
+    "ExtendedStateObserver",
+    "FiniteDifferences",
     "HOSMObserver",
+    "HighGainObserver",
     "INPUT_NAMES",
     "LevantDifferentiator",
     "LieDerivatives",
+    "LinearObserverState",
     "LoopState",
     "MetricsAccumulator",
     "NoDisturbance",
@@ -412,6 +447,7 @@ __all__ = [
     "RELATIVE_DEGREE",
     "RK4",
     "SCENARIOS",
+    "SCENARIO_TITLES",
     "STATE_NAMES",
     "STATE_UNITS",
     "STATUS_DIVERGED",
@@ -429,6 +465,7 @@ __all__ = [
     "Study",
     "SumDisturbance",
     "SwitchedSinusoid",
+    "TrueDerivatives",
     "TunableGains",
     "Tuner",
     "TuningProblem",
@@ -442,11 +479,14 @@ __all__ = [
     "build_case",
     "case_metrics",
     "clip_rows",
+    "compare_report",
+    "comparison_rows",
     "constraint_penalty",
     "control_step",
     "controls_from_rotor_forces",
     "decimated_steps",
     "decoupling_terms",
+    "derivative_source",
     "describe",
     "describe_gains",
     "differentiate",
@@ -467,6 +507,7 @@ __all__ = [
     "lie_terms",
     "load_gains",
     "load_study",
+    "local_device_count",
     "loop_from_gains",
     "loop_gains",
     "merge_chunks",
@@ -477,6 +518,7 @@ __all__ = [
     "paper_force_disturbance",
     "paper_loop",
     "paper_moment_disturbance",
+    "parse_compare",
     "parse_study",
     "parse_tuning",
     "plant_dynamics",
@@ -485,6 +527,7 @@ __all__ = [
     "plot_overview",
     "poles_to_gains",
     "poly_from_poles",
+    "prepare_tuning_output",
     "projected_direction",
     "quadrotor_lie_derivatives",
     "quadrotor_rhs",
@@ -499,11 +542,11 @@ __all__ = [
     "rotor_matrix",
     "routh_parameters",
     "run_cases",
+    "run_compare",
     "run_front",
     "run_metrics",
     "run_scenarios",
     "run_study",
-    "prepare_tuning_output",
     "run_tuning",
     "same_gains",
     "sample_inputs",
@@ -516,6 +559,7 @@ __all__ = [
     "split_indices",
     "stack_cases",
     "standard_gains",
+    "start_distributed",
     "study_batch",
     "study_size",
     "summary_table",

@@ -1,12 +1,21 @@
-"""The `hosmjax` command line."""
+"""The `hosmjax` command line.
+
+It reaches the library through the package's public namespace, whose names are imported on
+first use (`hosmjax/__init__.py`): `hosmjax --help` and a refused option load no JAX, and a
+command loads what it uses. JAX's float64 mode is switched on before JAX is loaded
+(`_enable_x64`).
+"""
 
 from __future__ import annotations
 
 import argparse
 import os
+import subprocess
 import sys
 import time
 from pathlib import Path
+
+import hosmjax as hj
 
 
 def _check_output_file(path: Path, option: str, suffix: str, force: bool) -> None:
@@ -69,34 +78,28 @@ def _cmd_simulate(args) -> int:
         plot_stem = plot_stem.with_suffix("")
     for ext in (".png", ".pdf"):
         _check_output_file(plot_stem.with_suffix(ext), "--plot", ext, args.force)
-    from ._dataset import write_dataset
-    from ._plots import plot_overview, save_figure
-    from ._scenarios import SCENARIO_TITLES, paper_case, paper_config, paper_loop, run_scenarios
-    from ._simulation import trajectory_nbytes
-
-    loop = paper_loop(
+    loop = hj.paper_loop(
         discretization=args.discretization,
         derivative_source=args.derivatives,
         inner_state=args.inner_state,
     )
     if args.gains:
-        from ._gains import load_gains
-
-        loop = load_gains(args.gains).apply(loop)
-    config = paper_config(duration=args.duration, dt=args.dt, log_every=args.log_every)
+        loop = hj.load_gains(args.gains).apply(loop)
+    config = hj.paper_config(duration=args.duration, dt=args.dt, log_every=args.log_every)
     # the logged trajectory, held about three times (result, dataset, file encoding)
-    need = 3 * trajectory_nbytes(loop, paper_case(args.scenario, reading=args.reading), config)
+    case = hj.paper_case(args.scenario, reading=args.reading)
+    need = 3 * hj.trajectory_nbytes(loop, case, config)
     _check_memory(need, f"logging {config.n_logs} samples (--duration {args.duration:g} s, "
                   f"--dt {args.dt:g} s, --log-every {args.log_every})",
                   "raise --log-every or shorten --duration", args.yes)  # fmt: skip
     t0 = time.perf_counter()
-    _, ds = run_scenarios(
+    _, ds = hj.run_scenarios(
         [(args.scenario, args.reading)], loop=loop, config=config, noise_std=args.noise
     )
     out.parent.mkdir(parents=True, exist_ok=True)
-    out = write_dataset(ds, out)
-    fig = plot_overview(ds, 0, title=f"scenario {SCENARIO_TITLES[args.scenario]}, {args.reading}")
-    paths = save_figure(fig, str(plot_stem))
+    out = hj.write_dataset(ds, out)
+    title = f"scenario {hj.SCENARIO_TITLES[args.scenario]}, {args.reading}"
+    paths = hj.save_figure(hj.plot_overview(ds, 0, title=title), str(plot_stem))
     status = int(ds.final_status.values[0])
     e = abs(ds.tracking_error.isel(case=0, time=-1)).max().item()
     print(f"wrote {out} and {', '.join(paths)} in {time.perf_counter() - t0:.1f} s")
@@ -105,48 +108,42 @@ def _cmd_simulate(args) -> int:
 
 
 def _cmd_figures(args) -> int:
-    from paper_figures import main as figures_main
-
-    argv = ["--out", args.out] + (["--quick"] if args.quick else [])
+    """Run the figure script `paper_figures` of the repository (it lives beside the package,
+    in a checkout) in a fresh process, as `make figures` does."""
+    root = _checkout_with("paper_figures/__main__.py", "figures")
+    # the paths as the user gave them, from the user's directory
+    argv = ["--out", str(Path(args.out).resolve())] + (["--quick"] if args.quick else [])
     argv += ["--force"] if args.force else []
-    return figures_main(argv + (["--gains", args.gains] if args.gains else []))
+    argv += ["--gains", str(Path(args.gains).resolve())] if args.gains else []
+    cmd = [sys.executable, "-m", "paper_figures", *argv]
+    return subprocess.run(cmd, cwd=root, check=False).returncode
+
+
+def _checkout_with(relative: str, command: str) -> Path:
+    """The repository checkout (the working directory, or the one this package is in) that
+    holds `relative`; ValueError if there is none."""
+    for root in (Path.cwd(), Path(__file__).resolve().parents[1]):
+        if (root / relative).is_file():
+            return root
+    raise ValueError(f"{command}: {relative} not found; run from a checkout of the hosmjax "
+                     "repository")  # fmt: skip
 
 
 def _cmd_montecarlo(args) -> int:
-    import jax
-
     if args.distributed or args.coordinator:
-        kw = {}
-        if args.coordinator:
-            kw = dict(
-                coordinator_address=args.coordinator,
-                num_processes=args.num_processes,
-                process_id=args.process_id,
-            )
-        try:
-            jax.distributed.initialize(**kw)
-        except RuntimeError as exc:
-            raise ValueError(
-                f'{exc} JAX started its backend before jax.distributed.initialize(): launch '
-                f'with `python -c "import '
-                "jax; jax.distributed.initialize(); from hosmjax._cli import main; "
-                'main()" montecarlo ...` (see hosmjax._montecarlo)'
-            ) from None
+        hj.start_distributed(args.coordinator, args.num_processes, args.process_id)
     if args.chunk_size < 1:
         raise ValueError(f"--chunk-size must be >= 1 (cases per compiled batch); got "
                          f"{args.chunk_size}")  # fmt: skip
-    n_local = jax.local_device_count()
+    n_local = hj.local_device_count()
     if args.devices is not None and not 1 <= args.devices <= n_local:
         raise ValueError(
             f"--devices must lie in [1, {n_local}] (the devices JAX sees here); got "
             f"{args.devices}. On a CPU, start with "
             "XLA_FLAGS=--xla_force_host_platform_device_count=K for K host devices"
         )
-    from ._montecarlo import report, run_study, study_size
-    from ._study import load_study
-
-    study = load_study(args.study)
-    size = study_size(study, args.chunk_size)
+    study = hj.load_study(args.study)
+    size = hj.study_size(study, args.chunk_size)
     # the merge holds the chunks and the merged results
     _check_memory(3 * (size["results_bytes"] + size["traces_bytes"]),
                   f"the study ({size['cases']} cases)", "lower study.cases or the grid",
@@ -154,7 +151,7 @@ def _cmd_montecarlo(args) -> int:
     print(f"{size['cases']} cases in {size['chunks']} chunks, {size['case_steps']:.3g} "
           f"case-steps; results about {size['results_bytes'] / 2**20:.3g} MiB")  # fmt: skip
     t0 = time.perf_counter()
-    ds = run_study(
+    ds = hj.run_study(
         study,
         args.out,
         chunk_size=args.chunk_size,
@@ -168,17 +165,37 @@ def _cmd_montecarlo(args) -> int:
     if ds is None:  # not process 0 of a multi-host run
         return 0
     print(f"{study.n_cases} cases in {args.out} ({time.perf_counter() - t0:.1f} s)")
-    table, paths = report(args.out, plots=not args.no_plots)
+    table, paths = hj.report(args.out, plots=not args.no_plots)
     print(table)
     if paths:
         print("figures: " + ", ".join(p for p in paths if p.endswith(".png")))
     return 0
 
 
-def _cmd_report(args) -> int:
-    from ._montecarlo import report
+def _cmd_compare(args) -> int:
+    if args.chunk_size < 1:
+        raise ValueError(f"--chunk-size must be >= 1 (cases per compiled batch); got "
+                         f"{args.chunk_size}")  # fmt: skip
+    path = Path(args.study)
+    designs = hj.parse_compare(path.read_text(encoding="utf-8"), where=str(path))
+    sizes = [hj.study_size(s, args.chunk_size) for s in designs.values()]
+    _check_memory(3 * sum(z["results_bytes"] + z["traces_bytes"] for z in sizes),
+                  f"the comparison ({len(designs)} designs)", "lower study.cases or the grid",
+                  args.yes)  # fmt: skip
+    print(f"{len(designs)} designs ({', '.join(designs)}) x {sizes[0]['cases']} cases, "
+          f"{sum(z['case_steps'] for z in sizes):.3g} case-steps")  # fmt: skip
+    t0 = time.perf_counter()
+    datasets = hj.run_compare(path, args.out, chunk_size=args.chunk_size, resume=args.resume,
+                           force=args.force, progress=not args.no_progress)  # fmt: skip
+    print(f"compared in {args.out} ({time.perf_counter() - t0:.1f} s)")
+    table, paths = hj.compare_report(args.out, datasets, plots=not args.no_plots)
+    print(table)
+    print("written: " + ", ".join(p for p in paths if not p.endswith(".pdf")))
+    return 0
 
-    table, paths = report(
+
+def _cmd_report(args) -> int:
+    table, paths = hj.report(
         args.dir, plots=not args.no_plots, failure_map=tuple(args.map) if args.map else None
     )
     print(table)
@@ -188,8 +205,6 @@ def _cmd_report(args) -> int:
 
 
 def _cmd_tune(args) -> int:
-    from ._tuning import run_front, run_tuning
-
     if args.steps is not None and args.steps < 1:
         raise ValueError(f"--steps must be >= 1 (gradient iterations); got {args.steps}")
     if args.budget is not None and not args.budget > 0:
@@ -198,11 +213,11 @@ def _cmd_tune(args) -> int:
                      resume=args.resume, force=args.force)  # fmt: skip
     t0 = time.perf_counter()
     if args.front:
-        run_front(args.study, args.out, ratios=args.ratios, **overrides)
+        hj.run_front(args.study, args.out, ratios=args.ratios, **overrides)
         print(f"wrote {args.out} in {time.perf_counter() - t0:.0f} s (front.png, one directory "
               "per chattering budget)")  # fmt: skip
         return 0
-    summary = run_tuning(args.study, args.out, **overrides)
+    summary = hj.run_tuning(args.study, args.out, **overrides)
     walls = ", ".join(f"{m} {w:.0f} s" for m, w in summary["wall_s"].items())
     print(f"wrote {args.out} in {time.perf_counter() - t0:.0f} s ({walls}; "
           f"{summary['n_tuned']} tuned gains)")  # fmt: skip
@@ -216,21 +231,10 @@ def _cmd_tune(args) -> int:
 def _cmd_bench(args) -> int:
     """Run the benchmark suite `experiments/benchmarks/suite.py` of the repository in a fresh
     process, with the host split into one XLA device per core (this must be set before JAX
-    starts, and importing hosmjax starts it)."""
-    import os
-    import subprocess
-
-    candidates = [Path.cwd(), Path(__file__).resolve().parents[1]]
-    suite = next(
-        (c / "experiments" / "benchmarks" / "suite.py" for c in candidates
-         if (c / "experiments" / "benchmarks" / "suite.py").is_file()),
-        None,
-    )  # fmt: skip
-    if suite is None:
-        raise ValueError(
-            "bench: experiments/benchmarks/suite.py not found; run from a checkout of the "
-            "hosmjax repository"
-        )
+    starts)."""
+    suite = _checkout_with("experiments/benchmarks/suite.py", "bench") / "experiments" / (
+        "benchmarks/suite.py"
+    )
     if Path(args.out).exists() and not args.force:
         raise ValueError(f"--out {args.out!r} exists; pass --force to overwrite it")
     env = dict(os.environ)
@@ -279,7 +283,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--log-every", type=int, default=10, help="log every this many steps")
     s.add_argument("--discretization", choices=("euler", "taylor"), default="euler",
                    help="observer discretization")  # fmt: skip
-    s.add_argument("--derivatives", choices=("observer", "true", "finite_difference"),
+    s.add_argument("--derivatives", choices=("observer", "true", "finite_difference",
+                                             "high_gain", "extended_state"),
                    default="observer", help="source of the output derivatives")  # fmt: skip
     s.add_argument("--inner-state", choices=("reconstructed", "true"), default="reconstructed",
                    help="state used by the inner loop")  # fmt: skip
@@ -346,6 +351,19 @@ def build_parser() -> argparse.ArgumentParser:
     mc.add_argument("--process-id", type=int, default=None)
     mc.set_defaults(func=_cmd_montecarlo)
 
+    c = sub.add_parser("compare", help="run the same sampled cases through several designs")
+    c.add_argument("study", help="comparison TOML (a study plus a [compare] table), e.g. "
+                   "sweeps/compare_observers.toml")  # fmt: skip
+    c.add_argument("--out", required=True, help="output directory (one study per design)")
+    c.add_argument("--resume", action="store_true", help="continue an interrupted comparison")
+    c.add_argument("--force", action="store_true", help="discard an existing comparison")
+    c.add_argument("--chunk-size", type=int, default=256, help="cases per compiled batch")
+    c.add_argument("--no-progress", action="store_true", help="no progress bar")
+    c.add_argument("--no-plots", action="store_true", help="write the table only")
+    c.add_argument("--yes", action="store_true",
+                   help="run a comparison over a quarter of the memory")  # fmt: skip
+    c.set_defaults(func=_cmd_compare)
+
     b = sub.add_parser("bench", help="benchmark suite: throughput, stages, NumPy yardstick")
     b.add_argument("--out", default="experiments/benchmarks/results/suite.json")
     b.add_argument("--quick", action="store_true", help="small sizes (smoke run)")
@@ -373,8 +391,20 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _enable_x64() -> None:
+    """Switch on JAX's float64 mode (hosmjax computes in float64): through JAX's config where
+    JAX is loaded already (`main` called from Python), else by ``JAX_ENABLE_X64``, which JAX
+    reads when it is loaded, on the first use of a library name."""
+    jax = sys.modules.get("jax")
+    if jax is not None:
+        jax.config.update("jax_enable_x64", True)
+    else:
+        os.environ["JAX_ENABLE_X64"] = "1"
+
+
 _RESUME_HINTS = {
     "montecarlo": "every finished chunk is kept; continue with the same command and --resume",
+    "compare": "every finished chunk is kept; continue with the same command and --resume",
     "tune": "every method's last iteration is kept in --out; continue with the same command "
     "and --resume",
     "simulate": "nothing was written",
@@ -387,9 +417,7 @@ def main(argv: list[str] | None = None) -> int:
     anything else is a bug and shows its traceback."""
     args = build_parser().parse_args(argv)
     name = f"hosmjax {args.command}"
-    import jax
-
-    jax.config.update("jax_enable_x64", True)  # hosmjax computes in float64
+    _enable_x64()
     try:
         return args.func(args)
     except ValueError as exc:

@@ -14,6 +14,7 @@ import xarray as xr
 
 from ._model import INPUT_NAMES, INPUT_UNITS, OUTPUT_NAMES, STATE_NAMES, STATE_UNITS
 from ._simulation import STATUS_NAMES, SimulationResult
+from ._version import __version__
 
 ROTOR_NAMES = ("F1", "F2", "F3", "F4")
 CONTROL_NAMES = ("u1", "u2", "u3", "u4")
@@ -136,7 +137,6 @@ def trajectory_dataset(
         "control": list(CONTROL_NAMES),
         "rotor": list(ROTOR_NAMES),
     }
-    from . import __version__
 
     ds_attrs = {
         "title": "hosmjax closed-loop simulation",

@@ -227,7 +227,11 @@ class TunableGains(eqx.Module):
 
     def apply(self, loop: ClosedLoop, smoothing: float = 0.0,
               smoothing_mode: str = "relative") -> ClosedLoop:  # fmt: skip
-        """`loop` with these gains (and the observer's smoothing, 0 for the exact loop)."""
+        """`loop` with these gains (and the observer's smoothing, 0 for the exact loop). The
+        controller's gains always; the observer's where the loop's derivative source is the
+        paper's observer (`HOSMObserver`), while another source is kept as it is."""
+        if not isinstance(loop.observer, HOSMObserver):
+            return eqx.tree_at(lambda lp: lp.controller, loop, self.controller())
         observer = self.observer(loop.observer, smoothing, smoothing_mode)
         return eqx.tree_at(lambda lp: (lp.controller, lp.observer), loop,
                            (self.controller(), observer))  # fmt: skip
@@ -517,6 +521,9 @@ def loop_from_gains(loop: ClosedLoop, values: dict) -> ClosedLoop:
     """`loop` with the observer and controller gains of `loop_gains` values (arrays, traced
     or not, in the layout of `LOOP_GAINS_SHAPES`)."""
     v = {k: jnp.asarray(values[k], jnp.float64) for k in LOOP_GAINS_KEYS}
+    controller = ControllerGains(position=v["lambda_position"], yaw=v["lambda_yaw"])
+    if not isinstance(loop.observer, HOSMObserver):
+        return eqx.tree_at(lambda lp: lp.controller, loop, controller)
     observer = HOSMObserver(
         lipschitz=loop.observer.lipschitz,
         filter_time_constant=v["filter_time_constant"],
@@ -524,6 +531,5 @@ def loop_from_gains(loop: ClosedLoop, values: dict) -> ClosedLoop:
         position_gains=v["position_gains"],
         yaw_gains=v["yaw_gains"],
     )
-    controller = ControllerGains(position=v["lambda_position"], yaw=v["lambda_yaw"])
     return eqx.tree_at(lambda lp: (lp.controller, lp.observer), loop, (controller, observer))
 

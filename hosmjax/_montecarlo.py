@@ -101,6 +101,7 @@ from ._model import DISTURBANCE_NAMES, OUTPUT_NAMES, QuadrotorParams, hover_stat
 from ._observer import HOSMObserver
 from ._plots import save_figure
 from ._references import SmoothReference
+from ._scenarios import derivative_source
 from ._simulation import (
     STATUS_NAMES,
     STATUS_OK,
@@ -126,6 +127,7 @@ from ._study import (
     static_value,
 )
 from ._turbulence import DrydenTurbulence
+from ._version import __version__
 
 CHUNK_RE = re.compile(r"cases_(\d{8})_(\d{8})\.nc$")
 GAINS_FILE = "gains.json"
@@ -221,9 +223,11 @@ def build_case(
     loop = ClosedLoop(
         nominal=nominal,
         controller=controller,
-        observer=observer,
+        observer=derivative_source(
+            statics["loop.derivative_source"], observer,
+            high_gain_epsilon=s["loop.high_gain_epsilon"], eso_bandwidth=s["loop.eso_bandwidth"],
+        ),  # fmt: skip
         reference=SmoothReference(),
-        derivative_source=statics["loop.derivative_source"],
         inner_state=statics["loop.inner_state"],
         compensate_disturbance=bool(statics["loop.compensate_disturbance"]),
         tilt_limit=s["loop.tilt_limit"],
@@ -356,14 +360,17 @@ def case_gains(inputs: dict, gains=None) -> dict[str, np.ndarray]:
 
 
 @functools.lru_cache(maxsize=32)
-def _runner(terms: tuple, statics_items: tuple, n_devices: int):
+def _runner(terms: tuple, statics_items: tuple, n_devices: int, design=None):
     """The jitted batch program of a compiled group; the loop gains are per-case inputs
-    (``gains.*``, `case_gains`), so tuned gains reuse the compiled program."""
+    (``gains.*``, `case_gains`), so tuned gains reuse the compiled program. `design`: see
+    `run_cases`."""
     statics = dict(statics_items)
 
     def one(s):
         gains = {k: s["gains." + k] for k in LOOP_GAINS_KEYS}
         loop, case = build_case(terms, statics, s, gains)
+        if design is not None:
+            loop = design(loop, s)
         return case_metrics(loop, case, statics)
 
     fn = jax.vmap(one)
@@ -381,12 +388,20 @@ def run_cases(
     n_devices: int = 1,
     *,
     gains=None,
+    design=None,
 ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray], np.ndarray]:
     """Sample and simulate the cases `indices` (one compiled group, at most `chunk_size`,
     padded to it): returns the sampled inputs, the metrics and the tracking-error traces.
 
     `gains` (a `TunableGains`, a gains file's path or record, or None for the study's own)
-    replaces the observer's and the controller's gains of every case (`build_case`)."""
+    replaces the observer's and the controller's gains of every case (`build_case`).
+
+    `design`: None, or a function `design(loop, inputs) -> ClosedLoop` of one case's
+    `ClosedLoop` as the study builds it (`build_case`) and its sampled inputs (a dict of
+    arrays, traced: ``inputs["noise.std"]`` etc.), which returns the loop to simulate: the
+    study's cases run through a design of one's own (another derivative source, other
+    gains), everything else unchanged. It must be a pure function of its arguments, and the
+    same function object between calls (it is part of the compiled program's key)."""
     idx = np.asarray(indices, dtype=np.int64)
     groups = idx // study.cases_per_group
     if np.unique(groups).size != 1:
@@ -403,7 +418,7 @@ def run_cases(
         if k != "grid_point"
     }
     items = tuple(sorted((k, static_value(v)) for k, v in statics.items()))
-    metrics, trace = _runner(study.terms, items, n_devices)(
+    metrics, trace = _runner(study.terms, items, n_devices, design)(
         {k: jnp.asarray(v) for k, v in feed.items()}
     )
     metrics = {k: np.asarray(v)[: idx.size] for k, v in metrics.items()}
@@ -420,8 +435,6 @@ def chunk_dataset(study: Study, indices, inputs, metrics, *, gains: dict | None 
     With a gains record `gains` (`gains_record`) the attributes ``gains`` (its values as
     JSON), ``gains_source`` and ``gains_overrides`` say which gains the loop ran with, and
     the study quantities they replace (`GAIN_QUANTITIES`) are left out of the inputs."""
-    from . import __version__
-
     idx = np.asarray(indices, dtype=np.int64)
     statics = study.groups()[int(idx[0] // study.cases_per_group)]
     skip = GAIN_QUANTITIES if gains is not None else ()
@@ -648,6 +661,34 @@ def prepare_output(
     return False
 
 
+def start_distributed(
+    coordinator: str | None = None,
+    num_processes: int | None = None,
+    process_id: int | None = None,
+) -> None:
+    """`jax.distributed.initialize` for a multi-host study (module docstring): auto-detected
+    without arguments, else the coordinator's ``HOST:PORT``, the number of processes and this
+    one's id. It must run before JAX starts its backend; ValueError says so otherwise."""
+    kw = {}
+    if coordinator:
+        kw = dict(coordinator_address=coordinator, num_processes=num_processes,
+                  process_id=process_id)  # fmt: skip
+    try:
+        jax.distributed.initialize(**kw)
+    except RuntimeError as exc:
+        raise ValueError(
+            f'{exc} JAX started its backend before jax.distributed.initialize(): launch '
+            f'with `python -c "import '
+            "jax; jax.distributed.initialize(); from hosmjax._cli import main; "
+            'main()" montecarlo ...` (see hosmjax._montecarlo)'
+        ) from None
+
+
+def local_device_count() -> int:
+    """The number of devices JAX sees in this process (`run_study`'s `n_devices` range)."""
+    return jax.local_device_count()
+
+
 def run_study(
     study: Study | str | os.PathLike,
     out: str | os.PathLike,
@@ -660,6 +701,7 @@ def run_study(
     wait_timeout: float = 24 * 3600.0,
     gains=None,
     time_limit_s: float | None = None,
+    design=None,
 ) -> xr.Dataset | None:
     """Run (or resume) a study into the directory `out`; returns the merged dataset (on
     process 0; None on the other processes of a multi-host run).
@@ -677,7 +719,10 @@ def run_study(
     constant and the controller's gains of every case, in place of the study's
     `GAIN_QUANTITIES` (which must then not vary). The record is kept as ``OUT/gains.json``
     and in the dataset's attributes (``gains``, ``gains_source``); resuming a study with
-    other gains than it started with raises ValueError."""
+    other gains than it started with raises ValueError.
+
+    `design` (see `run_cases`) runs every case through a design of one's own. The chunk
+    files do not record it: resume a study with the design it started with."""
     if not isinstance(study, Study):
         study = load_study(study)
     record = gains_record(gains)
@@ -724,7 +769,8 @@ def run_study(
         if bar is not None and (c == 0 or a % study.cases_per_group == 0):
             bar.set_postfix_str("compiling the chunk program")  # a new compiled group
         idx = np.arange(a, b)
-        inputs, metrics, trace = run_cases(study, idx, chunk_size, n_devices, gains=record)
+        inputs, metrics, trace = run_cases(study, idx, chunk_size, n_devices, gains=record,
+                                           design=design)  # fmt: skip
         if a < study.log_cases:
             k = min(b, study.log_cases) - a
             tds = trace_dataset(study, idx[:k], trace[:k], gains=record)
@@ -783,10 +829,16 @@ def _uncovered(study: Study, done) -> list[tuple[int, int]]:
 
 
 def _open_all(paths) -> list[xr.Dataset]:
+    """The chunk files, loaded, without their on-disk encodings: a merged variable is written
+    as its merged values need (a static string input of one group, e.g. ``"observer"``, must
+    not fix the width of another's, ``"finite_difference"``)."""
     out = []
     for p in paths:
         with xr.open_dataset(p, engine="h5netcdf") as ds:
-            out.append(ds.load())
+            ds = ds.load()
+        for v in ds.variables.values():
+            v.encoding = {}
+        out.append(ds)
     return out
 
 

@@ -25,6 +25,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from ._differentiator import SMOOTHING_MODES, LevantDifferentiator
+from ._sources import AbstractDerivativeSource
 from ._validation import check_choice, check_range
 
 DISCRETIZATIONS = ("euler", "taylor")
@@ -66,8 +67,10 @@ def _per_channel(x):
     return jnp.broadcast_to(x, (4,)) if x.ndim == 0 else x
 
 
-class HOSMObserver(eqx.Module):
-    r"""The paper's observer (20)-(21) with its disturbance-estimate filter.
+class HOSMObserver(AbstractDerivativeSource):
+    r"""The paper's observer (20)-(21) with its disturbance-estimate filter, a derivative
+    source (`AbstractDerivativeSource`): its estimates are its state, its disturbance
+    estimate the filtered injections $\hat\xi$.
 
     Build it from the paper's gains, `HOSMObserver(gamma=..., alpha=...)`, shared by the three
     position axes as in the paper, or per axis with `position_gains` and `yaw_gains`.
@@ -197,6 +200,23 @@ class HOSMObserver(eqx.Module):
             jnp.asarray(yaw_offset, jnp.float64), (2,)
         )
         return ObserverState(position=pos, yaw=yaw, filtered=jnp.zeros(4))
+
+    def estimates(
+        self,
+        state: ObserverState,
+        measurement: Float[Array, "4"],
+        dt: float,
+        x: Float[Array, "14"],
+        nominal,
+    ) -> Float[Array, "4 5"]:
+        r"""$\hat y^{(k)}$ of the state (`ObserverState.output_derivatives`), before the
+        update with $y_k$."""
+        del measurement, dt, x, nominal
+        return state.output_derivatives()
+
+    def disturbance_estimate(self, state: ObserverState) -> Float[Array, "4"]:
+        r"""$\hat\xi$: the filtered injections."""
+        return state.filtered
 
     def step(
         self,

@@ -20,17 +20,21 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+from jaxtyping import ArrayLike
 
+from ._dataset import trajectory_dataset
 from ._disturbances import (
     READINGS,
     SwitchedSinusoid,
     paper_force_disturbance,
     paper_moment_disturbance,
 )
+from ._linear_observers import ExtendedStateObserver, HighGainObserver
 from ._model import QuadrotorParams, hover_state
 from ._observer import HOSMObserver
 from ._references import SmoothReference
-from ._simulation import Case, ClosedLoop, SimulationConfig
+from ._simulation import Case, ClosedLoop, SimulationConfig, simulate_batch
+from ._sources import AbstractDerivativeSource, FiniteDifferences, TrueDerivatives
 from ._validation import check_choice
 
 SCENARIOS = ("a", "b", "c")
@@ -66,6 +70,37 @@ def scenario_disturbance(name: str, reading: str = "literal") -> SwitchedSinusoi
     return SwitchedSinusoid(amplitude=0.0, frequency=0.1, switch_time=1e9, reading=reading)
 
 
+DERIVATIVE_SOURCES = ("observer", "true", "finite_difference", "high_gain", "extended_state")
+"""The names of the derivative sources in a study file and on the command line."""
+
+
+def derivative_source(
+    name: str,
+    observer: HOSMObserver,
+    *,
+    high_gain_epsilon: ArrayLike = 1.0 / 40.0,
+    eso_bandwidth: ArrayLike = 40.0,
+) -> AbstractDerivativeSource:
+    """The derivative source a study file or the command line names (`DERIVATIVE_SOURCES`):
+    `"observer"` is the paper's observer `observer`, `"true"` `TrueDerivatives()`,
+    `"finite_difference"` `FiniteDifferences()`, `"high_gain"`
+    `HighGainObserver(epsilon=high_gain_epsilon)` and `"extended_state"`
+    `ExtendedStateObserver(bandwidth=eso_bandwidth)`."""
+    check_choice("derivative_source", name, DERIVATIVE_SOURCES)
+    if name == "observer":
+        return observer
+    if name == "true":
+        return TrueDerivatives()
+    if name == "finite_difference":
+        return FiniteDifferences()
+    if name == "high_gain":
+        return HighGainObserver(epsilon=high_gain_epsilon)
+    return ExtendedStateObserver(bandwidth=eso_bandwidth)
+
+
+_named_source = derivative_source  # `paper_loop`'s keyword of the same name hides it
+
+
 def paper_loop(
     *,
     discretization: str = "euler",
@@ -78,11 +113,11 @@ def paper_loop(
     the default reference; the loop options as given."""
     return ClosedLoop(
         nominal=QuadrotorParams(),
-        observer=HOSMObserver(
-            filter_time_constant=filter_time_constant, discretization=discretization
+        observer=_named_source(
+            derivative_source,
+            HOSMObserver(filter_time_constant=filter_time_constant, discretization=discretization),
         ),
         reference=SmoothReference(),
-        derivative_source=derivative_source,
         inner_state=inner_state,
         compensate_disturbance=compensate_disturbance,
     )
@@ -149,8 +184,6 @@ def run_scenarios(
     Returns `(result, dataset)`: the batched `SimulationResult` and its labelled
     `xarray.Dataset` (cases named `"b-literal"` etc., configuration in the attributes).
     """
-    from ._dataset import trajectory_dataset
-
     loop = paper_loop() if loop is None else loop
     config = paper_config() if config is None else config
     for name, reading in scenarios:
@@ -159,8 +192,6 @@ def run_scenarios(
     cases = stack_cases(
         [paper_case(n, reading=r, noise_std=noise_std, seed=seed) for n, r in scenarios]
     )
-    from ._simulation import simulate_batch
-
     result = simulate_batch(loop, cases, config)
     names = [f"{n}-{r}" for n, r in scenarios]
     ds = trajectory_dataset(

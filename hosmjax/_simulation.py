@@ -24,13 +24,13 @@ import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, Float, Int, PyTree
 
 from ._compile import backend_compiler_options
 from ._controller import ControllerGains, inner_loop, outer_loop
 from ._disturbances import AbstractDisturbance, NoDisturbance
 from ._fastmath import cos
-from ._lie import flow_derivatives, lie_terms, quadrotor_lie_derivatives
+from ._lie import flow_derivatives, lie_terms
 from ._model import (
     QuadrotorParams,
     _quadrotor_rhs_parts,
@@ -39,10 +39,11 @@ from ._model import (
     quadrotor_rhs,
     rotor_forces,
 )
-from ._observer import HOSMObserver, ObserverState
+from ._observer import HOSMObserver
 from ._reconstruction import reconstruct_state
 from ._references import AbstractReference, SmoothReference
 from ._solvers import RK4
+from ._sources import AbstractDerivativeSource
 from ._turbulence import DiscreteDryden, DrydenTurbulence
 from ._validation import check_choice, check_range, require_x64
 
@@ -53,7 +54,6 @@ STATUS_TILT = 3
 STATUS_NAN = 4
 STATUS_NAMES = ("ok", "diverged", "singular", "tilt_limit", "nan")
 
-DERIVATIVE_SOURCES = ("observer", "true", "finite_difference")
 INNER_STATES = ("reconstructed", "true")
 
 
@@ -157,16 +157,15 @@ class ClosedLoop(eqx.Module):
     - `nominal`: the controller's model parameters (the Lie terms and reconstruction use
       them; the plant's true parameters live in `Case`).
     - `controller`: outer-loop gains $\lambda$ (`ControllerGains`).
-    - `observer`: the HOSM observer (`HOSMObserver`).
-    - `reference`: the reference trajectory.
-    - `derivative_source` (static): `"observer"` (practical), `"true"` ($L_f^k h$ at the
-      true state, idealised) or `"finite_difference"` (backward differences of the last four
-      measurements: the plain baseline against which the observer's chattering is judged).
+    - `observer`: the derivative source (`AbstractDerivativeSource`): the paper's
+      observer (`HOSMObserver`, the default), `TrueDerivatives()` ($L_f^k h$ at the true
+      state, idealised), `FiniteDifferences()` (backward differences of the last four
+      measurements: the plain baseline against which the observer's chattering is judged),
+      or a design of one's own.
     - `inner_state` (static): `"reconstructed"` ((24)-(27) from the derivative source's
       estimates) or `"true"`.
-    - `compensate_disturbance` (static): subtract the observer's filtered injections
-      $\hat\xi$ in (14). The observer runs whatever the derivative source, so a
-      finite-difference baseline must switch this off to be free of the observer.
+    - `compensate_disturbance` (static): subtract the source's disturbance estimate
+      $\hat\xi$ in (14) (zeros for a source that has none).
     - `zeta_min` [N] $> 0$: thrust below which $\Delta$ counts as singular (default 0.1).
     - `cos_min` in $(0, 1)$: $\cos\theta$ or $\cos\phi$ of the inner-loop state below which
       $\Delta$ counts as singular (default 0.01, about 89.4 deg).
@@ -177,9 +176,8 @@ class ClosedLoop(eqx.Module):
 
     nominal: QuadrotorParams = QuadrotorParams()
     controller: ControllerGains = ControllerGains()
-    observer: HOSMObserver = HOSMObserver()
+    observer: AbstractDerivativeSource = HOSMObserver()
     reference: AbstractReference = SmoothReference()
-    derivative_source: str = eqx.field(default="observer", static=True)
     inner_state: str = eqx.field(default="reconstructed", static=True)
     compensate_disturbance: bool = eqx.field(default=True, static=True)
     zeta_min: Float[Array, ""] = eqx.field(default=0.1, converter=jnp.asarray)
@@ -188,7 +186,11 @@ class ClosedLoop(eqx.Module):
     divergence_bound: Float[Array, ""] = eqx.field(default=100.0, converter=jnp.asarray)
 
     def __check_init__(self):
-        check_choice("ClosedLoop.derivative_source", self.derivative_source, DERIVATIVE_SOURCES)
+        if not isinstance(self.observer, AbstractDerivativeSource):
+            raise TypeError(
+                "ClosedLoop.observer must be an AbstractDerivativeSource (HOSMObserver, "
+                f"TrueDerivatives, FiniteDifferences or one's own); got {type(self.observer)}"
+            )
         check_choice("ClosedLoop.inner_state", self.inner_state, INNER_STATES)
         check_range("ClosedLoop.zeta_min", self.zeta_min, low=0.0)
         check_range("ClosedLoop.cos_min", self.cos_min, low=0.0, high=1.0)
@@ -357,12 +359,11 @@ class StepSummary(eqx.Module):
 
 
 class LoopState(eqx.Module):
-    """The scan carry: true plant state, observer state, the last four measurements (rows,
-    newest first; used by the finite-difference source), status and failure time."""
+    """The scan carry: true plant state, the derivative source's state (its own pytree),
+    the turbulence state, status and failure time."""
 
     x: Float[Array, "14"]
-    observer: ObserverState
-    history: Float[Array, "4 4"]
+    observer: PyTree
     wind_state: Float[Array, "5"]
     status: Int[Array, ""]
     fail_time: Float[Array, ""]
@@ -392,17 +393,6 @@ def _measure(case: Case, x, k):
         return output(x)
     noise = case.noise_std * jax.random.normal(_stream_key(case, 0, k), (4,))
     return output(x) + noise
-
-
-def _finite_differences(history: Float[Array, "4 4"], dt: float) -> Float[Array, "4 5"]:
-    r"""Backward differences of the last four measurements $y_k, y_{k-1}, y_{k-2}, y_{k-3}$:
-    $\nabla y / dt$, $\nabla^2 y / dt^2$, $\nabla^3 y / dt^3$ (yaw: up to the first)."""
-    h0, h1, h2, h3 = history[0], history[1], history[2], history[3]
-    d1 = (h0 - h1) / dt
-    d2 = (h0 - 2 * h1 + h2) / dt**2
-    d3 = (h0 - 3 * h1 + 3 * h2 - h3) / dt**3
-    est = jnp.stack([h0, d1, d2, d3, jnp.zeros_like(h0)], axis=1)
-    return est.at[3, 2:].set(0.0)
 
 
 def control_step(
@@ -445,19 +435,12 @@ def _step(loop, case, config, carry, k, wind_process):
     x, obs = carry.x, carry.observer
     yd = loop.reference.derivatives(t, 4)  # (5, 4)
     y_meas = _measure(case, x, k)
-    history = jnp.concatenate([y_meas[None], carry.history[:3]], axis=0)
-
-    if loop.derivative_source == "true":
-        lie_true = quadrotor_lie_derivatives(x, loop.nominal, order=3)
-        y_est = jnp.concatenate([lie_true.along_f[:4].T, jnp.zeros((4, 1), x.dtype)], axis=1)
-        y_est = y_est.at[3, 2:].set(0.0)
-    elif loop.derivative_source == "finite_difference":
-        y_est = _finite_differences(history, dt)
-    else:
-        y_est = obs.output_derivatives()
+    source = loop.observer
+    y_est = source.estimates(obs, y_meas, dt, x, loop.nominal)
+    xi_hat = source.disturbance_estimate(obs)
     err = y_est - yd.T
     err = err.at[3, 2:].set(0.0)
-    zf = obs.filtered if loop.compensate_disturbance else jnp.zeros(4, x.dtype)
+    zf = xi_hat if loop.compensate_disturbance else jnp.zeros(4, x.dtype)
     v = outer_loop(loop.controller, err, _top_derivative(yd), zf)
 
     x_in, rec_ok = _inner_state(loop, x, y_est)
@@ -472,7 +455,7 @@ def _step(loop, case, config, carry, k, wind_process):
     )
     ubar = inner_loop(b, delta, v, ok)
 
-    obs_new, raw = loop.observer.step(obs, y_meas, v, dt)
+    obs_new, raw = source.step(obs, y_meas, v, dt)
     if wind_process is None:
         wind, wind_state = jnp.zeros(3, x.dtype), carry.wind_state
     else:
@@ -495,13 +478,12 @@ def _step(loop, case, config, carry, k, wind_process):
     next_carry = LoopState(
         x=jnp.where(advance, x_new, x),
         observer=jax.tree_util.tree_map(lambda a, b_: jnp.where(advance, a, b_), obs_new, obs),
-        history=jnp.where(advance, history, carry.history),
         wind_state=jnp.where(advance, wind_state, carry.wind_state),
         status=jnp.where(running, new_status, carry.status),
         fail_time=jnp.where(running & (new_status != STATUS_OK), t, carry.fail_time),
     )
     _, forces = _controls_and_forces(x, ubar, case.params)
-    est_err = jnp.stack([obs.position[:, 0] - x[0:3], obs.position[:, 1] - x[6:9]], axis=1)
+    est_err = jnp.stack([y_est[:3, 0] - x[0:3], y_est[:3, 1] - x[6:9]], axis=1)
     summary = StepSummary(
         tracking_error=e_now,
         rotor_forces=forces,
@@ -517,7 +499,7 @@ def _step(loop, case, config, carry, k, wind_process):
         virtual_input=v,
         inputs=ubar,
         injections=raw,
-        disturbance_estimate=obs.filtered,
+        disturbance_estimate=xi_hat,
         status=next_carry.status,
     )
     return next_carry, summary, record
@@ -640,7 +622,6 @@ def initial_state(
     return LoopState(
         x=case.x0,
         observer=obs,
-        history=jnp.broadcast_to(output(case.x0), (4, 4)),
         wind_state=wind0,
         status=jnp.asarray(STATUS_OK, jnp.int32),
         fail_time=jnp.asarray(jnp.inf, jnp.float64),

@@ -27,9 +27,12 @@ Tables and keys (see `QUANTITIES` for shapes, defaults and ranges)::
 
     [study]        name, description, cases, seed, scenario ("a"|"b"|"c"), log_cases
     [simulation]   dt, duration, substeps                                     (static)
-    [loop]         discretization, derivative_source, inner_state,
+    [loop]         discretization, derivative_source ("observer"|"true"|
+                   "finite_difference"|"high_gain"|"extended_state"), inner_state,
                    compensate_disturbance                                     (static)
-                   filter_time_constant, lipschitz, tilt_limit, divergence_bound
+                   filter_time_constant, lipschitz, tilt_limit, divergence_bound,
+                   high_gain_epsilon (2), eso_bandwidth (2): the linear observers'
+                   epsilon and bandwidth for (x, y, z) and psi
     [controller]   position_pole, yaw_pole: gains of (s + p)^4 and (s + q)^2, the speeds
                    p, q > 0 of the poles at -p, -q (a gains file lists the poles, negative)
     [plant]        m, Ix, Iy, Iz, d, C           the true plant (paper values by default)
@@ -59,7 +62,7 @@ from pathlib import Path
 import numpy as np
 
 from ._disturbances import PAPER_SWITCH_TIMES
-from ._scenarios import PAPER_DEFAULTS, SCENARIOS
+from ._scenarios import DERIVATIVE_SOURCES, PAPER_DEFAULTS, SCENARIOS
 from ._turbulence import FT as _FT
 from ._turbulence import KNOT, MAX_ALTITUDE_FT, W20_KNOTS
 
@@ -141,7 +144,7 @@ QUANTITIES: tuple[Quantity, ...] = (
     Quantity("loop.discretization", "euler", kind="choice", static=True,
              choices=("euler", "taylor")),
     Quantity("loop.derivative_source", "observer", kind="choice", static=True,
-             choices=("observer", "true", "finite_difference")),
+             choices=DERIVATIVE_SOURCES),
     Quantity("loop.inner_state", "reconstructed", kind="choice", static=True,
              choices=("reconstructed", "true")),
     Quantity("loop.compensate_disturbance", True, kind="bool", static=True),
@@ -185,6 +188,10 @@ QUANTITIES: tuple[Quantity, ...] = (
     Quantity("metrics.settle_time", 10.0, static=True, units="s", **_NONNEG),
     Quantity("metrics.settling_band", 0.05, static=True, units="m", **_POS),
     Quantity("metrics.every", 10, kind="int", static=True, low=1, low_inclusive=True),
+    Quantity("loop.high_gain_epsilon", 1.0 / 40.0, shape=(2,), dims=("lipschitz_axis",),
+             units="s", **_POS),
+    Quantity("loop.eso_bandwidth", 40.0, shape=(2,), dims=("lipschitz_axis",),
+             units="rad/s", **_POS),
 )  # fmt: skip
 QUANTITY_INDEX = {q.name: i for i, q in enumerate(QUANTITIES)}
 BY_NAME = {q.name: q for q in QUANTITIES}

@@ -103,6 +103,7 @@ from ._montecarlo import (
     study_differences,
     value_differences,
 )
+from ._observer import HOSMObserver
 from ._plots import new_figure, save_figure
 from ._simulation import (
     STATUS_OK,
@@ -182,7 +183,8 @@ def run_metrics(
     process = wind_process(case, config)
     k_settle = int(round(settle / config.dt))
     obs = loop.observer
-    eps = obs.smoothing if obs.smoothing_mode == "absolute" else 0.0
+    absolute = isinstance(obs, HOSMObserver) and obs.smoothing_mode == "absolute"
+    eps = obs.smoothing if absolute else 0.0
 
     def step(c, k):
         carry, acc = c

@@ -222,18 +222,17 @@ def test_tune_interrupted_by_sigint_resumes_to_the_same_gains(tmp_path):
     assert same
 
 
-def test_figures_and_bench_refuse_an_earlier_run_without_force(tmp_path, capsys):
+def test_figures_and_bench_refuse_an_earlier_run_without_force(tmp_path, capfd):
     """The overwrite rule of every command: an earlier run's output is kept unless --force
-    (checked before any simulation or benchmark starts)."""
+    (checked before any simulation or benchmark starts). `hosmjax figures` runs the figure
+    script in a process of its own: its exit code and message come through."""
     (tmp_path / "figs" / "data").mkdir(parents=True)
     (tmp_path / "figs" / "claims.md").write_text("an earlier run")
-    with pytest.raises(SystemExit) as exc:
-        cli_main(["figures", "--quick", "--out", str(tmp_path / "figs")])
-    assert exc.value.code == 2
-    err = capsys.readouterr().err
+    assert cli_main(["figures", "--quick", "--out", str(tmp_path / "figs")]) == 2
+    err = capfd.readouterr().err
     assert "holds an earlier run" in err and "--force" in err and "--redraw" in err
     assert (tmp_path / "figs" / "claims.md").read_text() == "an earlier run"
     (tmp_path / "suite.json").write_text("{}")
     assert cli_main(["bench", "--quick", "--out", str(tmp_path / "suite.json")]) == 2
-    _one_line_error(capsys, "exists", "--force")
+    _one_line_error(capfd, "exists", "--force")
     assert (tmp_path / "suite.json").read_text() == "{}"

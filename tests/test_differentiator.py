@@ -15,7 +15,7 @@ import pytest
 import typeguard
 from jaxtyping import Array, Float
 
-from hosmjax._differentiator import LevantDifferentiator, differentiate, standard_gains
+from hosmjax import LevantDifferentiator, differentiate, standard_gains
 
 # Test signal f(t) = sin(t) + 0.5 cos(0.7 t); |f^(k)| <= 1 + 0.5 * 0.7^k <= 1.5, so L = 2 is a
 # safe Lipschitz constant for every order used here.

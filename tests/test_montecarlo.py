@@ -16,10 +16,16 @@ import pytest
 import xarray as xr
 
 import hosmjax as hj
+from hosmjax import (
+    build_case,
+    parse_study,
+    read_results,
+    report,
+    run_cases,
+    run_study,
+    summary_table,
+)
 from hosmjax._cli import main
-from hosmjax._metrics import summary_table
-from hosmjax._montecarlo import build_case, read_results, report, run_cases, run_study
-from hosmjax._study import parse_study
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -445,3 +451,17 @@ def test_montecarlo_interrupted_by_sigint_resumes_to_the_same_study(reference, t
                        capture_output=True)  # fmt: skip
     assert r.returncode == 0, r.stderr.decode()[-2000:]
     _assert_same_study(read_results(out), ref)
+
+
+def test_merged_static_strings_keep_their_full_width(tmp_path):
+    """A static string input gridded over compiled groups ("observer", then the longer
+    "finite_difference"): the merged results hold each value whole (the first chunk file's
+    encoding must not fix the width of the others)."""
+    text = STUDY.replace("duration = 2.0", "duration = 0.6") + (
+        '\n[loop]\nderivative_source = {grid = ["observer", "finite_difference"]}\n'
+        "compensate_disturbance = false\n"
+    )
+    ds = run_study(parse_study(text), tmp_path / "s", chunk_size=CHUNK)
+    values = ds["loop.derivative_source"].values
+    assert sorted(set(values.tolist())) == ["finite_difference", "observer"]
+    assert read_results(tmp_path / "s")["loop.derivative_source"].values.tolist() == list(values)

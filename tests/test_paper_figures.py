@@ -31,11 +31,11 @@ def _git_status() -> str | None:
 
 @pytest.fixture(scope="module")
 def quick_out(tmp_path_factory):
-    from hosmjax._cli import main as cli_main
-
+    # the script `hosmjax figures` runs (in this process, so that the tests below reuse its
+    # compiled programs; tests/test_cli.py runs the command itself)
     out = tmp_path_factory.mktemp("figs")
     before = _git_status()
-    assert cli_main(["figures", "--out", str(out), "--quick"]) == 0
+    assert paper_figures.main(["--out", str(out), "--quick"]) == 0
     assert _git_status() == before  # nothing written outside --out
     return out
 
@@ -45,13 +45,12 @@ def test_full_figures_write_nothing_outside_out(tmp_path, monkeypatch):
     """`hosmjax figures --out DIR` without --quick (the full settings' code path, on a short
     horizon) leaves the checkout as it was: the README's copies are `make figures`' alone."""
     import paper_figures._simulate as sim
-    from hosmjax._cli import main as cli_main
 
     monkeypatch.setattr(sim, "FULL", dataclasses.replace(sim.QUICK, quick=False))
     before = _git_status()
     if before is None:
         pytest.skip("not a git checkout")
-    assert cli_main(["figures", "--out", str(tmp_path)]) == 0
+    assert paper_figures.main(["--out", str(tmp_path)]) == 0
     assert _git_status() == before
     assert (tmp_path / "claims.md").is_file()
 
@@ -106,15 +105,13 @@ def test_quick_figures_with_tuned_gains(tmp_path):
     simulations reuse its compiled programs)."""
     import json
 
-    from hosmjax._cli import main as cli_main
-
     tuned = hj.TunableGains.from_values(gamma=(4.0, 3.0, 2.0, 1.8), alpha=(1.3, 1.2),
                                         filter_time_constant=0.03,
                                         position_poles=(-4.0, -4.5, -5.5, -6.0),
                                         yaw_poles=(-4.0, -6.0))  # fmt: skip
     path = hj.save_gains(tuned, tmp_path / "tuned.json")
     out = tmp_path / "figs"
-    assert cli_main(["figures", "--quick", "--out", str(out), "--gains", str(path)]) == 0
+    assert paper_figures.main(["--quick", "--out", str(out), "--gains", str(path)]) == 0
     record = tuned.to_dict()
     for b in BATCHES:
         ds = hj.read_dataset(out / "data" / f"{b}.nc")
@@ -124,8 +121,12 @@ def test_quick_figures_with_tuned_gains(tmp_path):
         loop = json.loads(ds.attrs["loop"])  # the loop that was simulated
         obs = loop["observer"]  # per axis: (gamma_1..3, alpha_4) of x, y, z; (gamma_4, alpha_6)
         gamma, alpha = record["gamma"], record["alpha"]
-        np.testing.assert_allclose(obs["position_gains"], [gamma[:3] + alpha[:1]] * 3, rtol=1e-12)
-        np.testing.assert_allclose(obs["yaw_gains"], [gamma[3], alpha[1]], rtol=1e-12)
+        if b == "fd_fullrate":  # the finite-difference baseline has no observer gains to set
+            assert "position_gains" not in obs, obs
+        else:
+            np.testing.assert_allclose(obs["position_gains"], [gamma[:3] + alpha[:1]] * 3,
+                                       rtol=1e-12)  # fmt: skip
+            np.testing.assert_allclose(obs["yaw_gains"], [gamma[3], alpha[1]], rtol=1e-12)
         np.testing.assert_allclose(loop["controller"]["position"], record["lambda_position"],
                                    rtol=1e-12)  # fmt: skip
     assert all((out / f"{n}.png").is_file() for n in FIGURES)

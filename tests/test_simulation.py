@@ -180,8 +180,10 @@ def test_bad_config_names_the_field(kwargs, field):
 
 
 def test_bad_loop_options_name_the_field():
-    with pytest.raises(ValueError, match="ClosedLoop.derivative_source"):
-        hj.ClosedLoop(derivative_source="oracle")
+    with pytest.raises(TypeError, match="ClosedLoop.observer must be an AbstractDerivative"):
+        hj.ClosedLoop(observer="oracle")
+    with pytest.raises(ValueError, match="derivative_source must be one of"):
+        hj.derivative_source("oracle", hj.HOSMObserver())
     with pytest.raises(ValueError, match="ClosedLoop.tilt_limit"):
         hj.ClosedLoop(tilt_limit=2.0)
     with pytest.raises(ValueError, match="Case.noise_std"):

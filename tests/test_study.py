@@ -5,8 +5,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hosmjax._montecarlo import plan_chunks, sample_inputs
-from hosmjax._study import Dist, Fixed, Grid, load_study, parse_study
+import hosmjax as hj
+from hosmjax import load_study, parse_study, sample_inputs
+from hosmjax._montecarlo import plan_chunks
+from hosmjax._study import Dist, Fixed, Grid
 
 SWEEPS = sorted((Path(__file__).resolve().parents[1] / "sweeps").glob("*.toml"))
 
@@ -142,13 +144,16 @@ estimate_scale = {grid = [1.0, 2.0]}
 
 @pytest.mark.parametrize("path", SWEEPS, ids=[p.name for p in SWEEPS])
 def test_ready_made_sweeps_are_valid(path):
-    if "[tuning]" in path.read_text():  # a tuning file: a study plus its [tuning] table
+    text = path.read_text()
+    if "[tuning]" in text:  # a tuning file: a study plus its [tuning] table
         from hosmjax._tuning import parse_tuning
 
-        _, st = parse_tuning(path.read_text())
+        studies = [parse_tuning(text)[1]]
+    elif "[compare]" in text:  # a comparison: one study per design
+        studies = list(hj.parse_compare(text, where=str(path)).values())
     else:
-        st = load_study(path)
-    assert st.n_cases >= 1
+        studies = [load_study(path)]
+    assert all(st.n_cases >= 1 for st in studies)
 
 
 def test_noise_stream_only_when_a_case_is_noisy():

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import hosmjax as hj
-from hosmjax._tuning import parse_tuning
+from hosmjax import parse_tuning
 
 STUDY = open("sweeps/tuning.toml").read()
 

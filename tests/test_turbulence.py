@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from hosmjax._turbulence import DiscreteDryden, DrydenTurbulence, dryden_sample
+from hosmjax import DiscreteDryden, DrydenTurbulence, dryden_sample
 
 FT = 0.3048
 KNOT = 1852.0 / 3600.0

@@ -108,7 +108,7 @@ class LoopDesign:
         """The design of a `hj.ClosedLoop` in the configuration this module implements."""
         import hosmjax as hj
 
-        if (loop.derivative_source, loop.inner_state) != ("observer", "reconstructed"):
+        if not isinstance(loop.observer, hj.HOSMObserver) or loop.inner_state != "reconstructed":
             raise ValueError("only the observer source with the reconstructed state is here")
         obs = loop.observer
         if obs.discretization != "euler" or obs.smoothing != 0.0:
