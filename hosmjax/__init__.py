@@ -129,7 +129,12 @@ _EXPORTS = {
         "plot_overview",
         "save_figure",
     ),
-    "._reconstruction": ("reconstruct_state",),
+    "._reconstruction": (
+        "AbstractInnerState",
+        "ReconstructedState",
+        "TrueState",
+        "reconstruct_state",
+    ),
     "._references": (
         "AbstractReference",
         "ConstantReference",
@@ -152,6 +157,8 @@ _EXPORTS = {
         "UnrolledRK4",
     ),
     "._scenarios": (
+        "INNER_STATES",
+        "inner_state",
         "SCENARIO_TITLES",
         "DERIVATIVE_SOURCES",
         "derivative_source",
@@ -177,6 +184,7 @@ _EXPORTS = {
         "PlantArgs",
         "Signals",
         "SimulationConfig",
+        "Status",
         "SimulationResult",
         "StepSummary",
         "control_step",
@@ -331,14 +339,21 @@ if TYPE_CHECKING:
     )
     from ._observer import HOSMObserver, ObserverState
     from ._plots import plot_overview, save_figure
-    from ._reconstruction import reconstruct_state
+    from ._reconstruction import (
+        AbstractInnerState,
+        ReconstructedState,
+        TrueState,
+        reconstruct_state,
+    )
     from ._references import AbstractReference, ConstantReference, SmoothReference, time_derivatives
     from ._scenarios import (
         DERIVATIVE_SOURCES,
+        INNER_STATES,
         PAPER_DEFAULTS,
         SCENARIO_TITLES,
         SCENARIOS,
         derivative_source,
+        inner_state,
         paper_case,
         paper_config,
         paper_loop,
@@ -360,6 +375,7 @@ if TYPE_CHECKING:
         Signals,
         SimulationConfig,
         SimulationResult,
+        Status,
         StepSummary,
         control_step,
         initial_state,
@@ -411,6 +427,7 @@ from ._version import __version__ as __version__  # noqa: E402  (no JAX: it stay
 __all__ = [
     "AbstractDerivativeSource",
     "AbstractDisturbance",
+    "AbstractInnerState",
     "AbstractReference",
     "AbstractUnrolledERK",
     "AerodynamicDrag",
@@ -430,6 +447,7 @@ __all__ = [
     "FiniteDifferences",
     "HOSMObserver",
     "HighGainObserver",
+    "INNER_STATES",
     "INPUT_NAMES",
     "LevantDifferentiator",
     "LieDerivatives",
@@ -446,6 +464,7 @@ __all__ = [
     "QuadrotorParams",
     "RELATIVE_DEGREE",
     "RK4",
+    "ReconstructedState",
     "SCENARIOS",
     "SCENARIO_TITLES",
     "STATE_NAMES",
@@ -460,12 +479,14 @@ __all__ = [
     "SimulationConfig",
     "SimulationResult",
     "SmoothReference",
+    "Status",
     "StepDisturbance",
     "StepSummary",
     "Study",
     "SumDisturbance",
     "SwitchedSinusoid",
     "TrueDerivatives",
+    "TrueState",
     "TunableGains",
     "Tuner",
     "TuningProblem",
@@ -502,6 +523,7 @@ __all__ = [
     "hurwitz_coefficients",
     "initial_state",
     "inner_loop",
+    "inner_state",
     "input_matrix",
     "lie_derivatives",
     "lie_terms",

@@ -101,7 +101,7 @@ from ._model import DISTURBANCE_NAMES, OUTPUT_NAMES, QuadrotorParams, hover_stat
 from ._observer import HOSMObserver
 from ._plots import save_figure
 from ._references import SmoothReference
-from ._scenarios import derivative_source
+from ._scenarios import derivative_source, inner_state
 from ._simulation import (
     STATUS_NAMES,
     STATUS_OK,
@@ -228,7 +228,7 @@ def build_case(
             high_gain_epsilon=s["loop.high_gain_epsilon"], eso_bandwidth=s["loop.eso_bandwidth"],
         ),  # fmt: skip
         reference=SmoothReference(),
-        inner_state=statics["loop.inner_state"],
+        inner_state=inner_state(statics["loop.inner_state"]),
         compensate_disturbance=bool(statics["loop.compensate_disturbance"]),
         tilt_limit=s["loop.tilt_limit"],
         divergence_bound=s["loop.divergence_bound"],

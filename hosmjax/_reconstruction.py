@@ -16,6 +16,9 @@ velocity is $\hat x_2$.
 
 from __future__ import annotations
 
+import abc
+
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
@@ -82,3 +85,31 @@ def reconstruct_state(
         ]
     )
     return x_hat, ok
+
+
+class AbstractInnerState(eqx.Module):
+    r"""The state $x_{\mathrm{in}}$ the inner loop linearizes on (`docs/model.md`, "Inner
+    loop"): called as `inner(x, estimates, nominal)` with the true state `x` (14,), the
+    derivative source's estimates (4, 5) and the controller's model, it returns
+    $x_{\mathrm{in}}$ and whether it is defined (False makes the step singular)."""
+
+    @abc.abstractmethod
+    def __call__(
+        self, x: Float[Array, "14"], estimates: Float[Array, "4 5"], nominal: QuadrotorParams
+    ) -> tuple[Float[Array, "14"], Bool[Array, ""]]: ...
+
+
+class ReconstructedState(AbstractInnerState):
+    r"""The practical loop: the state rebuilt from the estimates by (24)-(27)
+    (`reconstruct_state`), with the controller's own thrust states $(\zeta, \xi)$."""
+
+    def __call__(self, x, estimates, nominal):
+        return reconstruct_state(estimates[:3, :4], estimates[3, :2], x[12], x[13], nominal)
+
+
+class TrueState(AbstractInnerState):
+    """The idealised loop: the true state, always defined."""
+
+    def __call__(self, x, estimates, nominal):
+        del estimates, nominal
+        return x, jnp.asarray(True)

@@ -32,6 +32,7 @@ from ._disturbances import (
 from ._linear_observers import ExtendedStateObserver, HighGainObserver
 from ._model import QuadrotorParams, hover_state
 from ._observer import HOSMObserver
+from ._reconstruction import AbstractInnerState, ReconstructedState, TrueState
 from ._references import SmoothReference
 from ._simulation import Case, ClosedLoop, SimulationConfig, simulate_batch
 from ._sources import AbstractDerivativeSource, FiniteDifferences, TrueDerivatives
@@ -100,6 +101,19 @@ def derivative_source(
 
 _named_source = derivative_source  # `paper_loop`'s keyword of the same name hides it
 
+INNER_STATES = ("reconstructed", "true")
+"""The names of the inner-loop states in a study file and on the command line."""
+
+
+def inner_state(name: str) -> AbstractInnerState:
+    """The inner-loop state a study file or the command line names (`INNER_STATES`):
+    `ReconstructedState()` or `TrueState()`."""
+    check_choice("inner_state", name, INNER_STATES)
+    return ReconstructedState() if name == "reconstructed" else TrueState()
+
+
+_named_inner_state = inner_state  # likewise
+
 
 def paper_loop(
     *,
@@ -118,7 +132,7 @@ def paper_loop(
             HOSMObserver(filter_time_constant=filter_time_constant, discretization=discretization),
         ),
         reference=SmoothReference(),
-        inner_state=inner_state,
+        inner_state=_named_inner_state(inner_state),
         compensate_disturbance=compensate_disturbance,
     )
 

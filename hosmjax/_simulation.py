@@ -18,6 +18,7 @@ that step on, so it can never corrupt the other cases of a `vmap`-ed batch.
 
 from __future__ import annotations
 
+import enum
 import math
 
 import diffrax
@@ -40,21 +41,35 @@ from ._model import (
     rotor_forces,
 )
 from ._observer import HOSMObserver
-from ._reconstruction import reconstruct_state
+from ._reconstruction import AbstractInnerState, ReconstructedState
 from ._references import AbstractReference, SmoothReference
 from ._solvers import RK4
 from ._sources import AbstractDerivativeSource
 from ._turbulence import DiscreteDryden, DrydenTurbulence
-from ._validation import check_choice, check_range, require_x64
+from ._validation import check_range, require_x64
 
-STATUS_OK = 0
-STATUS_DIVERGED = 1
-STATUS_SINGULAR = 2
-STATUS_TILT = 3
-STATUS_NAN = 4
-STATUS_NAMES = ("ok", "diverged", "singular", "tilt_limit", "nan")
 
-INNER_STATES = ("reconstructed", "true")
+class Status(enum.IntEnum):
+    """A case's status code (`SimulationResult.status`, a dataset's ``status``), like
+    diffrax's `RESULTS`: 0 for a case that ran to the end, else why it was frozen (the
+    inner loop singular, the state non-finite, roll or pitch beyond `tilt_limit`, a
+    position error beyond `divergence_bound`). The values are what datasets store."""
+
+    OK = 0
+    DIVERGED = 1
+    SINGULAR = 2
+    TILT_LIMIT = 3
+    NAN = 4
+
+
+STATUS_OK = Status.OK
+STATUS_DIVERGED = Status.DIVERGED
+STATUS_SINGULAR = Status.SINGULAR
+STATUS_TILT = Status.TILT_LIMIT
+STATUS_NAN = Status.NAN
+STATUS_NAMES = tuple(s.name.lower() for s in Status)
+"""The names of the codes, by value: ("ok", "diverged", "singular", "tilt_limit", "nan")."""
+
 
 
 def _default_solver() -> RK4:
@@ -162,8 +177,9 @@ class ClosedLoop(eqx.Module):
       state, idealised), `FiniteDifferences()` (backward differences of the last four
       measurements: the plain baseline against which the observer's chattering is judged),
       or a design of one's own.
-    - `inner_state` (static): `"reconstructed"` ((24)-(27) from the derivative source's
-      estimates) or `"true"`.
+    - `inner_state`: the state the inner loop linearizes on (`AbstractInnerState`):
+      `ReconstructedState()` ((24)-(27) from the derivative source's estimates, the
+      default) or `TrueState()`.
     - `compensate_disturbance` (static): subtract the source's disturbance estimate
       $\hat\xi$ in (14) (zeros for a source that has none).
     - `zeta_min` [N] $> 0$: thrust below which $\Delta$ counts as singular (default 0.1).
@@ -178,7 +194,7 @@ class ClosedLoop(eqx.Module):
     controller: ControllerGains = ControllerGains()
     observer: AbstractDerivativeSource = HOSMObserver()
     reference: AbstractReference = SmoothReference()
-    inner_state: str = eqx.field(default="reconstructed", static=True)
+    inner_state: AbstractInnerState = ReconstructedState()
     compensate_disturbance: bool = eqx.field(default=True, static=True)
     zeta_min: Float[Array, ""] = eqx.field(default=0.1, converter=jnp.asarray)
     cos_min: Float[Array, ""] = eqx.field(default=0.01, converter=jnp.asarray)
@@ -191,7 +207,11 @@ class ClosedLoop(eqx.Module):
                 "ClosedLoop.observer must be an AbstractDerivativeSource (HOSMObserver, "
                 f"TrueDerivatives, FiniteDifferences or one's own); got {type(self.observer)}"
             )
-        check_choice("ClosedLoop.inner_state", self.inner_state, INNER_STATES)
+        if not isinstance(self.inner_state, AbstractInnerState):
+            raise TypeError(
+                "ClosedLoop.inner_state must be an AbstractInnerState (ReconstructedState(), "
+                f"TrueState() or one's own); got {self.inner_state!r}"
+            )
         check_range("ClosedLoop.zeta_min", self.zeta_min, low=0.0)
         check_range("ClosedLoop.cos_min", self.cos_min, low=0.0, high=1.0)
         check_range(
@@ -512,11 +532,8 @@ def _controls_and_forces(x, ubar, params):
 
 
 def _inner_state(loop: ClosedLoop, x, y_est):
-    """The state the inner loop uses (`loop.inner_state`: the true one, or `reconstruct_state`
-    of the estimates) and whether it is defined."""
-    if loop.inner_state == "true":
-        return x, jnp.asarray(True)
-    return reconstruct_state(y_est[:3, :4], y_est[3, :2], x[12], x[13], loop.nominal)
+    """The state the inner loop uses (`loop.inner_state`) and whether it is defined."""
+    return loop.inner_state(x, y_est, loop.nominal)
 
 
 def _fast_signals(case: Case, rec: _StepRecord):

@@ -62,9 +62,9 @@ from pathlib import Path
 import numpy as np
 
 from ._disturbances import PAPER_SWITCH_TIMES
-from ._scenarios import DERIVATIVE_SOURCES, PAPER_DEFAULTS, SCENARIOS
+from ._scenarios import DERIVATIVE_SOURCES, INNER_STATES, PAPER_DEFAULTS, SCENARIOS
 from ._turbulence import FT as _FT
-from ._turbulence import KNOT, MAX_ALTITUDE_FT, W20_KNOTS
+from ._turbulence import MAX_ALTITUDE_FT, w20_speed
 
 DISTRIBUTIONS = {
     "normal": ("mean", "std"),
@@ -146,7 +146,7 @@ QUANTITIES: tuple[Quantity, ...] = (
     Quantity("loop.derivative_source", "observer", kind="choice", static=True,
              choices=DERIVATIVE_SOURCES),
     Quantity("loop.inner_state", "reconstructed", kind="choice", static=True,
-             choices=("reconstructed", "true")),
+             choices=INNER_STATES),
     Quantity("loop.compensate_disturbance", True, kind="bool", static=True),
     Quantity("loop.filter_time_constant", PAPER_DEFAULTS["filter_time_constant"], units="s",
              **_POS),
@@ -217,15 +217,7 @@ class Grid:
 
 
 def _w20(value, name):
-    if isinstance(value, str):
-        key = value.strip().lower()
-        if key not in W20_KNOTS:
-            raise ValueError(
-                f"{name} must be one of {sorted(W20_KNOTS)} or a W20 wind speed in m/s; "
-                f"got {value!r}"
-            )
-        return W20_KNOTS[key] * KNOT
-    return value
+    return w20_speed(value, name) if isinstance(value, str) else value
 
 
 _POLE_HINT = (" (the speed p > 0 of the poles at -p; a gains file lists the poles themselves, "

@@ -125,6 +125,19 @@ MIN_ALTITUDE_FT = 10.0
 MAX_ALTITUDE_FT = 1000.0
 """Upper (exclusive) limit of the implemented low-altitude model, in feet."""
 
+
+def w20_speed(intensity: str, name: str = "intensity") -> float:
+    """$W_{20}$ [m/s] of a named MIL-F-8785C intensity (`W20_KNOTS`, case and surrounding
+    blanks ignored); ValueError naming `name` and the allowed names otherwise."""
+    key = intensity.strip().lower()
+    if key not in W20_KNOTS:
+        raise ValueError(
+            f"{name} must be one of {sorted(W20_KNOTS)} or a W20 wind speed in m/s; "
+            f"got {intensity!r}"
+        )
+    return W20_KNOTS[key] * KNOT
+
+
 _SQRT3 = math.sqrt(3.0)
 _SQRT2 = math.sqrt(2.0)
 # Output row of the two-state lateral / vertical filter (states in m/s).
@@ -216,13 +229,7 @@ class DrydenTurbulence(eqx.Module):
         $\sigma_w = 0.1 W_{20}$, $\sigma_u = \sigma_v = \sigma_w/(0.177 + 0.000823 h)^{0.4}$.
         """
         if isinstance(intensity, str):
-            key = intensity.strip().lower()
-            if key not in W20_KNOTS:
-                raise ValueError(
-                    f"intensity must be one of {sorted(W20_KNOTS)} or a W20 wind speed in m/s;"
-                    f" got {intensity!r}"
-                )
-            w20 = _float(W20_KNOTS[key] * KNOT)
+            w20 = _float(w20_speed(intensity))
         else:
             _check("intensity", intensity, lambda v: v >= 0, "a W20 wind speed >= 0 m/s")
             w20 = _float(intensity)

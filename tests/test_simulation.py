@@ -184,6 +184,10 @@ def test_bad_loop_options_name_the_field():
         hj.ClosedLoop(observer="oracle")
     with pytest.raises(ValueError, match="derivative_source must be one of"):
         hj.derivative_source("oracle", hj.HOSMObserver())
+    with pytest.raises(TypeError, match="ClosedLoop.inner_state must be an AbstractInnerState"):
+        hj.ClosedLoop(inner_state="true")  # a name belongs to a study file: hj.inner_state
+    with pytest.raises(ValueError, match="inner_state must be one of"):
+        hj.inner_state("estimated")
     with pytest.raises(ValueError, match="ClosedLoop.tilt_limit"):
         hj.ClosedLoop(tilt_limit=2.0)
     with pytest.raises(ValueError, match="Case.noise_std"):

@@ -108,7 +108,8 @@ class LoopDesign:
         """The design of a `hj.ClosedLoop` in the configuration this module implements."""
         import hosmjax as hj
 
-        if not isinstance(loop.observer, hj.HOSMObserver) or loop.inner_state != "reconstructed":
+        if not (isinstance(loop.observer, hj.HOSMObserver)
+                and isinstance(loop.inner_state, hj.ReconstructedState)):  # fmt: skip
             raise ValueError("only the observer source with the reconstructed state is here")
         obs = loop.observer
         if obs.discretization != "euler" or obs.smoothing != 0.0:
