@@ -15,10 +15,8 @@ results are bitwise equal with and without them.
   ranges of buffers inside the regions of while loops and conditionals, instead of copying
   every loop-carried buffer an in-place update touches. XLA's GPU backend does this by
   default; the CPU backend does not. The plant's RK4 step (diffrax's stage loop, a
-  conditional inside a `while` carrying the 14 stage buffers) then needs far fewer copies:
-  the observer loop at N = 4096 on this project's 2-core reference machine ran 12-15 %
-  faster, compiled in the same time, in three interleaved in-process comparisons
-  (1.24 -> 1.36, 1.35 -> 1.51, 1.16 -> 1.33 M case-steps/s).
+  conditional inside a `while` carrying the 14 stage buffers) then needs far fewer copies
+  (the measurements are in the README's performance section).
 
 These are options of XLA's CPU backend: the library passes them only when JAX's default
 backend is the CPU (`backend_compiler_options`), and compiles with XLA's defaults

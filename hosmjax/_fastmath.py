@@ -1,10 +1,10 @@
 r"""Vectorizable float64 sine and cosine (one range reduction for both).
 
-XLA's float64 `sin` and `cos` on CPU are scalar library calls (about 6.5 ns and 9.7 ns for
-both per element on the reference 2-core machine) that break the vectorization of the fused
-loops they sit in; the closed loop evaluates about sixty of them per case and step (attitude
-angles in every plant stage and Lie derivative, the disturbance sinusoids). `sincos` computes
-both from one reduction with plain multiply-add arithmetic, which XLA vectorizes.
+XLA's float64 `sin` and `cos` on CPU are scalar library calls (the README's performance
+section has the timings) that break the vectorization of the fused loops they sit in; the
+closed loop evaluates about sixty of them per case and step (attitude angles in every plant
+stage and Lie derivative, the disturbance sinusoids). `sincos` computes both from one
+reduction with plain multiply-add arithmetic, which XLA vectorizes.
 
 Method (as in fdlibm's `__kernel_sin`/`__kernel_cos`, whose minimax coefficients are used):
 
@@ -150,8 +150,8 @@ def _cbrt(x):
 @jax.custom_jvp
 def cbrt(x: Float[ArrayLike, "*shape"]) -> Float[Array, "*shape"]:
     r"""$\sqrt[3]{x}$ elementwise with plain arithmetic that XLA vectorizes (XLA's float64
-    `cbrt` on CPU is a scalar library call, about 11 ns per element against 0.8 ns for
-    `sqrt`).
+    `cbrt` on CPU is a scalar library call; the README's performance section has the
+    timings).
 
     Method of fdlibm's `cbrt` (FreeBSD `s_cbrt.c`, whose constants are used): an estimate
     from the exponent bits divided by 3, a degree-4 polynomial to about 23 bits, rounded so

@@ -17,14 +17,14 @@ the positions to order 4 and the yaw to order 2 only (yaw to order 4 costs three
 much as all three positions to order 4). The quadrotor path works on the state as a tuple
 of 14 scalars (`_as_tuple`), not on a `(14,)` array: the forward cost is the same, but the
 reverse-mode derivative of nested `jvp`s over an array turns every slice and `at[].set` into
-scatters and zero-filled cotangents (its VJP cost 80-140 times its forward pass), while over
-scalars the transposed program is as small as the forward one (about 2 times). A gradient
-of the closed loop through the linearizing controller depends on this. `decoupling_terms`
+scatters and zero-filled cotangents, while over scalars the transposed program is as small
+as the forward one (the README's section on the cost of a gradient has the measurements).
+A gradient of the closed loop through the linearizing controller depends on this. `decoupling_terms`
 selects with static indices, so a caller that builds the full table
 (`quadrotor_lie_derivatives`) and keeps only $b$, $\Delta$ compiles to about the cost of
 `lie_terms`. Taylor mode (`jax.experimental.jet` with the ODE recursion
-$x_{k+1} = [f(x(t))]_k / (k + 1)$) was measured and is slower here at these low orders: it
-carries all 14 states' series and multiplies by instantiated zero series of constants.
+$x_{k+1} = [f(x(t))]_k / (k + 1)$) is not used: at these low orders it carries all 14
+states' series and multiplies by instantiated zero series of constants.
 """
 
 from __future__ import annotations

@@ -113,9 +113,8 @@ def plant_step(
     every component is then a contiguous array over the cases. With the state as one
     (14,) array, each stage's derivative is a concatenation, which XLA's fused loops
     evaluate element by element (the case axis strided, the shared sines recomputed per
-    component): the RK4 step at N = 4096 took 2.3 us per case-step in that form, 0.43 us in
-    this one (`hosmjax bench`, stages). The values are those of the array form up to
-    rounding."""
+    component; the README's performance section has the timings). The values are those of
+    the array form up to rounding."""
     h = dt / substeps
     xs = _unstack(x)
     for i in range(substeps):
@@ -231,7 +230,7 @@ class Case(eqx.Module):
       $x, y, z$, columns position..jerk; `yaw_offset` (2,) likewise for $(\psi, \psi')$.
     - `noise_std`: standard deviation of the measurement noise on $(x_0, y_0, z_0, \psi)$
       [m, m, m, rad], $\ge 0$; `None` (the default) for noise-free measurements with no
-      random stream drawn at all (a threefry draw per step costs about 0.3 us per case).
+      random stream drawn at all (a draw per step is a large part of a step's cost).
       Cases stacked into one batch must agree on `None` or not.
     - `turbulence`: optional Dryden turbulence (`DrydenTurbulence`); its gust velocity
       $(u_g, v_g, w_g)$ is taken along the inertial $(x, y, z)$ axes, held over each control
