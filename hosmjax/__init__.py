@@ -26,6 +26,7 @@ _EXPORTS = {
     "._compare": (
         "compare_report",
         "comparison_rows",
+        "load_compare",
         "parse_compare",
         "run_compare",
     ),
@@ -256,7 +257,13 @@ def __dir__() -> list[str]:
 
 
 if TYPE_CHECKING:
-    from ._compare import compare_report, comparison_rows, parse_compare, run_compare
+    from ._compare import (
+        compare_report,
+        comparison_rows,
+        load_compare,
+        parse_compare,
+        run_compare,
+    )
     from ._compile import COMPILER_OPTIONS, backend_compiler_options
     from ._controller import (
         ControllerGains,
@@ -527,6 +534,7 @@ __all__ = [
     "input_matrix",
     "lie_derivatives",
     "lie_terms",
+    "load_compare",
     "load_gains",
     "load_study",
     "local_device_count",

@@ -176,8 +176,7 @@ def _cmd_compare(args) -> int:
     if args.chunk_size < 1:
         raise ValueError(f"--chunk-size must be >= 1 (cases per compiled batch); got "
                          f"{args.chunk_size}")  # fmt: skip
-    path = Path(args.study)
-    designs = hj.parse_compare(path.read_text(encoding="utf-8"), where=str(path))
+    designs = hj.load_compare(args.study)
     sizes = [hj.study_size(s, args.chunk_size) for s in designs.values()]
     _check_memory(3 * sum(z["results_bytes"] + z["traces_bytes"] for z in sizes),
                   f"the comparison ({len(designs)} designs)", "lower study.cases or the grid",
@@ -185,7 +184,7 @@ def _cmd_compare(args) -> int:
     print(f"{len(designs)} designs ({', '.join(designs)}) x {sizes[0]['cases']} cases, "
           f"{sum(z['case_steps'] for z in sizes):.3g} case-steps")  # fmt: skip
     t0 = time.perf_counter()
-    datasets = hj.run_compare(path, args.out, chunk_size=args.chunk_size, resume=args.resume,
+    datasets = hj.run_compare(designs, args.out, chunk_size=args.chunk_size, resume=args.resume,
                            force=args.force, progress=not args.no_progress)  # fmt: skip
     print(f"compared in {args.out} ({time.perf_counter() - t0:.1f} s)")
     table, paths = hj.compare_report(args.out, datasets, plots=not args.no_plots)
@@ -232,9 +231,8 @@ def _cmd_bench(args) -> int:
     """Run the benchmark suite `experiments/benchmarks/suite.py` of the repository in a fresh
     process, with the host split into one XLA device per core (this must be set before JAX
     starts)."""
-    suite = _checkout_with("experiments/benchmarks/suite.py", "bench") / "experiments" / (
-        "benchmarks/suite.py"
-    )
+    relative = "experiments/benchmarks/suite.py"
+    suite = _checkout_with(relative, "bench") / relative
     if Path(args.out).exists() and not args.force:
         raise ValueError(f"--out {args.out!r} exists; pass --force to overwrite it")
     env = dict(os.environ)

@@ -87,8 +87,14 @@ def parse_compare(text: str, where: str = "compare file") -> dict[str, Study]:
     return out
 
 
+def load_compare(path: str | os.PathLike) -> dict[str, Study]:
+    """The design studies of the comparison file `path` (`parse_compare`; errors name it)."""
+    path = Path(path)
+    return parse_compare(path.read_text(encoding="utf-8"), where=str(path))
+
+
 def run_compare(
-    path: str | os.PathLike,
+    compare: str | os.PathLike | dict[str, Study],
     out: str | os.PathLike,
     *,
     chunk_size: int = 256,
@@ -96,10 +102,10 @@ def run_compare(
     force: bool = False,
     progress: bool = False,
 ) -> dict[str, xr.Dataset]:
-    """Run every design of the comparison file `path` into ``OUT/DESIGN`` (`run_study` with
-    its resume and overwrite rules) and return the datasets by design."""
-    path = Path(path)
-    designs = parse_compare(path.read_text(encoding="utf-8"), where=str(path))
+    """Run every design of a comparison (a file's path, or its `load_compare` studies) into
+    ``OUT/DESIGN`` (`run_study` with its resume and overwrite rules) and return the datasets
+    by design."""
+    designs = compare if isinstance(compare, dict) else load_compare(compare)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     results = {}
