@@ -26,7 +26,7 @@ def linear_error_solution(loop, x0, ts):
     lie = hj.quadrotor_lie_derivatives(x0, loop.nominal)
     yd = loop.reference.derivatives(jnp.zeros(()), 4)
     e0 = lie.along_f[:4].T - yd[:4].T
-    lp, ly = loop.controller.position, loop.controller.yaw
+    lp, ly = loop.controller.gains.position, loop.controller.gains.yaw
 
     def field(t, y, args):
         pos, yaw = y

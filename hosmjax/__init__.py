@@ -19,6 +19,20 @@ from typing import TYPE_CHECKING
 # `import hosmjax` and the command line's --help do not load JAX; `dir(hosmjax)` and
 # `from hosmjax import *` list them all, and a type checker reads the imports below.
 _EXPORTS = {
+    "._accumulators": (
+        "AbstractMetric",
+        "ControlEffort",
+        "GroundTruthErrors",
+        "MetricChain",
+        "PeakPositionError",
+        "PeakTilt",
+        "RotorForceRange",
+        "RotorForceVariation",
+        "Settling",
+        "StateEstimationError",
+        "TrackingError",
+        "monte_carlo_metrics",
+    ),
     "._compile": (
         "COMPILER_OPTIONS",
         "backend_compiler_options",
@@ -31,6 +45,9 @@ _EXPORTS = {
         "run_compare",
     ),
     "._controller": (
+        "AbstractController",
+        "ControlAction",
+        "FeedbackLinearization",
         "ControllerGains",
         "hurwitz_coefficients",
         "inner_loop",
@@ -85,7 +102,6 @@ _EXPORTS = {
         "relative_degree",
     ),
     "._metrics": (
-        "MetricsAccumulator",
         "decimated_steps",
         "summary_table",
         "wilson_interval",
@@ -226,11 +242,13 @@ _EXPORTS = {
         "run_front",
         "run_metrics",
         "run_tuning",
+        "shard_cases",
         "split_indices",
         "study_batch",
         "tune_cma",
         "tune_gradient",
         "tune_random",
+        "tuning_metrics",
         "tuning_problem",
         "zeroth_order_samples",
     ),
@@ -257,6 +275,20 @@ def __dir__() -> list[str]:
 
 
 if TYPE_CHECKING:
+    from ._accumulators import (
+        AbstractMetric,
+        ControlEffort,
+        GroundTruthErrors,
+        MetricChain,
+        PeakPositionError,
+        PeakTilt,
+        RotorForceRange,
+        RotorForceVariation,
+        Settling,
+        StateEstimationError,
+        TrackingError,
+        monte_carlo_metrics,
+    )
     from ._compare import (
         compare_report,
         comparison_rows,
@@ -266,7 +298,10 @@ if TYPE_CHECKING:
     )
     from ._compile import COMPILER_OPTIONS, backend_compiler_options
     from ._controller import (
+        AbstractController,
+        ControlAction,
         ControllerGains,
+        FeedbackLinearization,
         hurwitz_coefficients,
         inner_loop,
         outer_loop,
@@ -311,7 +346,7 @@ if TYPE_CHECKING:
         relative_degree,
     )
     from ._linear_observers import ExtendedStateObserver, HighGainObserver, LinearObserverState
-    from ._metrics import MetricsAccumulator, decimated_steps, summary_table, wilson_interval
+    from ._metrics import decimated_steps, summary_table, wilson_interval
     from ._model import (
         DISTURBANCE_NAMES,
         INPUT_NAMES,
@@ -419,11 +454,13 @@ if TYPE_CHECKING:
         run_front,
         run_metrics,
         run_tuning,
+        shard_cases,
         split_indices,
         study_batch,
         tune_cma,
         tune_gradient,
         tune_random,
+        tuning_metrics,
         tuning_problem,
         zeroth_order_samples,
     )
@@ -432,9 +469,11 @@ if TYPE_CHECKING:
 from ._version import __version__ as __version__  # noqa: E402  (no JAX: it stays light)
 
 __all__ = [
+    "AbstractController",
     "AbstractDerivativeSource",
     "AbstractDisturbance",
     "AbstractInnerState",
+    "AbstractMetric",
     "AbstractReference",
     "AbstractUnrolledERK",
     "AerodynamicDrag",
@@ -444,6 +483,8 @@ __all__ = [
     "ClosedLoop",
     "ConstantDisturbance",
     "ConstantReference",
+    "ControlAction",
+    "ControlEffort",
     "ControllerGains",
     "DERIVATIVE_SOURCES",
     "DISTURBANCE_NAMES",
@@ -451,7 +492,9 @@ __all__ = [
     "DrydenTurbulence",
     "ESTIMATORS",
     "ExtendedStateObserver",
+    "FeedbackLinearization",
     "FiniteDifferences",
+    "GroundTruthErrors",
     "HOSMObserver",
     "HighGainObserver",
     "INNER_STATES",
@@ -460,18 +503,22 @@ __all__ = [
     "LieDerivatives",
     "LinearObserverState",
     "LoopState",
-    "MetricsAccumulator",
+    "MetricChain",
     "NoDisturbance",
     "OUTPUT_NAMES",
     "ObjectiveWeights",
     "ObserverState",
     "PAPER_DEFAULTS",
+    "PeakPositionError",
+    "PeakTilt",
     "PlantArgs",
     "QUANTITIES",
     "QuadrotorParams",
     "RELATIVE_DEGREE",
     "RK4",
     "ReconstructedState",
+    "RotorForceRange",
+    "RotorForceVariation",
     "SCENARIOS",
     "SCENARIO_TITLES",
     "STATE_NAMES",
@@ -482,16 +529,19 @@ __all__ = [
     "STATUS_OK",
     "STATUS_SINGULAR",
     "STATUS_TILT",
+    "Settling",
     "Signals",
     "SimulationConfig",
     "SimulationResult",
     "SmoothReference",
+    "StateEstimationError",
     "Status",
     "StepDisturbance",
     "StepSummary",
     "Study",
     "SumDisturbance",
     "SwitchedSinusoid",
+    "TrackingError",
     "TrueDerivatives",
     "TrueState",
     "TunableGains",
@@ -541,6 +591,7 @@ __all__ = [
     "loop_from_gains",
     "loop_gains",
     "merge_chunks",
+    "monte_carlo_metrics",
     "outer_loop",
     "output",
     "paper_case",
@@ -583,6 +634,7 @@ __all__ = [
     "save_figure",
     "save_gains",
     "scenario_disturbance",
+    "shard_cases",
     "simulate",
     "simulate_batch",
     "solve_decoupling",
@@ -601,6 +653,7 @@ __all__ = [
     "tune_gradient",
     "tune_mask",
     "tune_random",
+    "tuning_metrics",
     "tuning_problem",
     "wilson_interval",
     "wind_process",

@@ -236,11 +236,7 @@ def _cmd_bench(args) -> int:
     if Path(args.out).exists() and not args.force:
         raise ValueError(f"--out {args.out!r} exists; pass --force to overwrite it")
     env = dict(os.environ)
-    if "xla_force_host_platform_device_count" not in env.get("XLA_FLAGS", ""):
-        n = args.devices or os.cpu_count() or 1
-        env["XLA_FLAGS"] = (
-            env.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={n}"
-        ).strip()
+    _split_host(env, args.devices)
     cmd = [sys.executable, str(suite), "--out", args.out]
     for flag in ("sizes", "sections", "duration", "repeats", "tuning_modes"):
         value = getattr(args, flag)
@@ -389,6 +385,16 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _split_host(env, n: int | None = None) -> None:
+    """One XLA host device per core (or `n`) in the environment `env`, unless its XLA_FLAGS
+    set the count already; JAX reads it when its backend starts."""
+    if "xla_force_host_platform_device_count" not in env.get("XLA_FLAGS", ""):
+        n = n or os.cpu_count() or 1
+        env["XLA_FLAGS"] = (
+            env.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={n}"
+        ).strip()
+
+
 def _enable_x64() -> None:
     """Switch on JAX's float64 mode (hosmjax computes in float64): through JAX's config where
     JAX is loaded already (`main` called from Python), else by ``JAX_ENABLE_X64``, which JAX
@@ -415,6 +421,10 @@ def main(argv: list[str] | None = None) -> int:
     anything else is a bug and shows its traceback."""
     args = build_parser().parse_args(argv)
     name = f"hosmjax {args.command}"
+    if argv is None and args.command == "tune":
+        # a command-line process, before JAX's backend starts: the tuning batches are laid
+        # out over every core (`shard_cases`)
+        _split_host(os.environ)
     _enable_x64()
     try:
         return args.func(args)

@@ -1,5 +1,8 @@
 r"""Feedback-linearizing controller (paper, equations (12)-(14)).
 
+A controller of the loop is an `AbstractController` (its interface below);
+`FeedbackLinearization` is the paper's, built from the functions of this module.
+
 Inner loop (12): $\bar u = \Delta(x)^{-1} (v - b(x))$.
 
 Outer loop (14), for $k = x, y, z$ and yaw:
@@ -14,11 +17,17 @@ $(s+5)^4$ and $(s+5)^2$, i.e. $(625, 500, 150, 20)$ and $(25, 10)$.
 
 from __future__ import annotations
 
+import abc
+
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, ArrayLike, Float
+from jaxtyping import Array, ArrayLike, Bool, Float
 
+from ._fastmath import cos
+from ._lie import lie_terms
+from ._model import QuadrotorParams
+from ._reconstruction import AbstractInnerState, ReconstructedState
 from ._validation import check_range, is_concrete
 
 
@@ -221,3 +230,100 @@ def routh_parameters(coeffs: ArrayLike, name: str = "coefficients") -> np.ndarra
         rem[deg] = 0.0
         num, den = den, rem
     return np.asarray(out)
+
+
+def top_derivative(derivs: Float[Array, "5 4"]) -> Float[Array, "4"]:
+    """$(x_0'''', y_0'''', z_0'''', \\psi'')$ from rows of derivatives $k = 0..4$."""
+    return jnp.concatenate([derivs[4, :3], derivs[2, 3:4]])
+
+
+class ControlAction(eqx.Module):
+    """What a controller returns for one sampling step: the virtual input $v$ (4,), which the
+    derivative source takes as its known input; the plant's inputs $\\bar u$ (4,); whether
+    they are defined (False freezes the case as singular); and the state the controller
+    acted on (14,)."""
+
+    virtual_input: Float[Array, "4"]
+    inputs: Float[Array, "4"]
+    ok: Bool[Array, ""]
+    inner_state: Float[Array, "14"]
+
+
+class AbstractController(eqx.Module):
+    r"""The interface of a controller (`docs/model.md`, "Controllers"): called once per
+    sampling step as `controller(estimates, reference, disturbance_estimate, x, nominal)`
+    with the derivative source's estimates (4, 5) (rows $x, y, z, \psi$, columns the
+    derivative order), the reference's derivatives $y_d^{(k)}$ (5, 4) (rows $k = 0..4$), the
+    source's disturbance estimate $\hat\xi$ (4,), the true state `x` (14,) (for idealised
+    components only: a practical controller reads the estimates) and its model's parameters
+    `nominal`; it returns a `ControlAction`. `inner_state(estimates, x, nominal)` is the
+    state it acts on, which `simulate` logs (default: `x`)."""
+
+    @abc.abstractmethod
+    def __call__(
+        self,
+        estimates: Float[Array, "4 5"],
+        reference: Float[Array, "5 4"],
+        disturbance_estimate: Float[Array, "4"],
+        x: Float[Array, "14"],
+        nominal: QuadrotorParams,
+    ) -> ControlAction: ...
+
+    def inner_state(self, estimates, x, nominal) -> Float[Array, "14"]:
+        """The state the controller acts on (logged by `simulate`); default the true state."""
+        del estimates, nominal
+        return x
+
+
+class FeedbackLinearization(AbstractController):
+    r"""The paper's controller: the outer loop (14) with `gains` on the estimated error
+    derivatives $e^{(k)} = \hat y^{(k)} - y_d^{(k)}$, minus $\hat\xi$ when
+    `compensate_disturbance`, and the inner loop (12) $\bar u = \Delta^{-1}(v - b)$ at the
+    state of its component `state` (`AbstractInnerState`: `ReconstructedState()` by
+    (24)-(27), the default, or `TrueState()`).
+
+    - `gains`: $\lambda$ (`ControllerGains`, default the paper's $(s+5)^4$, $(s+5)^2$);
+    - `compensate_disturbance` (static, default True);
+    - `zeta_min` [N] $\ge 0$: thrust below which $\Delta$ counts as singular (default 0.1);
+    - `cos_min` in $[0, 1]$: $\cos\theta$ or $\cos\phi$ of the inner-loop state below
+      which $\Delta$ counts as singular (default 0.01, about 89.4 deg).
+    """
+
+    gains: ControllerGains = ControllerGains()
+    state: AbstractInnerState = ReconstructedState()
+    compensate_disturbance: bool = eqx.field(default=True, static=True)
+    zeta_min: Float[Array, ""] = eqx.field(default=0.1, converter=jnp.asarray)
+    cos_min: Float[Array, ""] = eqx.field(default=0.01, converter=jnp.asarray)
+
+    def __check_init__(self):
+        if not isinstance(self.gains, ControllerGains):
+            raise TypeError(f"FeedbackLinearization.gains must be ControllerGains; got "
+                            f"{type(self.gains).__name__}")  # fmt: skip
+        if not isinstance(self.state, AbstractInnerState):
+            raise TypeError(
+                "FeedbackLinearization.state must be an AbstractInnerState "
+                f"(ReconstructedState(), TrueState() or one's own); got {self.state!r}"
+            )
+        check_range("FeedbackLinearization.zeta_min", self.zeta_min, low=0.0)
+        check_range("FeedbackLinearization.cos_min", self.cos_min, low=0.0, high=1.0)
+
+    def __call__(self, estimates, reference, disturbance_estimate, x, nominal):
+        err = estimates - reference.T
+        err = err.at[3, 2:].set(0.0)
+        zf = disturbance_estimate if self.compensate_disturbance else jnp.zeros(4, x.dtype)
+        v = outer_loop(self.gains, err, top_derivative(reference), zf)
+        x_in, rec_ok = self.state(x, estimates, nominal)
+        b, delta = lie_terms(x_in, nominal)
+        ok = (
+            rec_ok
+            & (jnp.abs(x_in[12]) > self.zeta_min)
+            & (cos(x_in[4]) > self.cos_min)
+            & (cos(x_in[5]) > self.cos_min)
+            & jnp.all(jnp.isfinite(delta))
+            & jnp.all(jnp.isfinite(b))
+        )
+        return ControlAction(virtual_input=v, inputs=inner_loop(b, delta, v, ok), ok=ok,
+                             inner_state=x_in)  # fmt: skip
+
+    def inner_state(self, estimates, x, nominal):
+        return self.state(x, estimates, nominal)[0]

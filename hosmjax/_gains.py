@@ -37,7 +37,13 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from ._controller import ControllerGains, hurwitz_coefficients, poly_from_poles, routh_parameters
+from ._controller import (
+    ControllerGains,
+    FeedbackLinearization,
+    hurwitz_coefficients,
+    poly_from_poles,
+    routh_parameters,
+)
 from ._observer import HOSMObserver
 from ._simulation import ClosedLoop
 from ._validation import check_range
@@ -228,12 +234,14 @@ class TunableGains(eqx.Module):
     def apply(self, loop: ClosedLoop, smoothing: float = 0.0,
               smoothing_mode: str = "relative") -> ClosedLoop:  # fmt: skip
         """`loop` with these gains (and the observer's smoothing, 0 for the exact loop). The
-        controller's gains always; the observer's where the loop's derivative source is the
+        controller's gains always (the loop's controller must be the paper's
+        `FeedbackLinearization`); the observer's where the loop's derivative source is the
         paper's observer (`HOSMObserver`), while another source is kept as it is."""
+        _check_paper_controller(loop)
         if not isinstance(loop.observer, HOSMObserver):
-            return eqx.tree_at(lambda lp: lp.controller, loop, self.controller())
+            return eqx.tree_at(lambda lp: lp.controller.gains, loop, self.controller())
         observer = self.observer(loop.observer, smoothing, smoothing_mode)
-        return eqx.tree_at(lambda lp: (lp.controller, lp.observer), loop,
+        return eqx.tree_at(lambda lp: (lp.controller.gains, lp.observer), loop,
                            (self.controller(), observer))  # fmt: skip
 
     def to_dict(self) -> dict:
@@ -522,8 +530,9 @@ def loop_from_gains(loop: ClosedLoop, values: dict) -> ClosedLoop:
     or not, in the layout of `LOOP_GAINS_SHAPES`)."""
     v = {k: jnp.asarray(values[k], jnp.float64) for k in LOOP_GAINS_KEYS}
     controller = ControllerGains(position=v["lambda_position"], yaw=v["lambda_yaw"])
+    _check_paper_controller(loop)
     if not isinstance(loop.observer, HOSMObserver):
-        return eqx.tree_at(lambda lp: lp.controller, loop, controller)
+        return eqx.tree_at(lambda lp: lp.controller.gains, loop, controller)
     observer = HOSMObserver(
         lipschitz=loop.observer.lipschitz,
         filter_time_constant=v["filter_time_constant"],
@@ -531,5 +540,16 @@ def loop_from_gains(loop: ClosedLoop, values: dict) -> ClosedLoop:
         position_gains=v["position_gains"],
         yaw_gains=v["yaw_gains"],
     )
-    return eqx.tree_at(lambda lp: (lp.controller, lp.observer), loop, (controller, observer))
+    return eqx.tree_at(lambda lp: (lp.controller.gains, lp.observer), loop,
+                       (controller, observer))  # fmt: skip
+
+
+def _check_paper_controller(loop) -> None:
+    if not isinstance(loop.controller, FeedbackLinearization):
+        raise TypeError(
+            "gains records set the gains of the paper's controller (FeedbackLinearization); "
+            f"the loop's controller is a {type(loop.controller).__name__}: tune it with a "
+            "reparameterisation of its own (an object with apply(loop, smoothing, "
+            "smoothing_mode))"
+        )
 

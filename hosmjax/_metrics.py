@@ -1,8 +1,9 @@
-r"""Per-case robustness metrics accumulated on the fly inside the closed-loop scan, and the
-summaries (tables, plots) of a Monte Carlo dataset.
+r"""The Monte Carlo dataset's per-case robustness metrics and its summaries (tables, plots).
 
-Accumulated per case over the sampling instants $t_k = k\,dt$ while the case is still
-running (status OK before the step; a failed case's frozen state is not counted), with
+The metrics are accumulated on the fly inside the closed-loop scan by the metric classes
+of `_accumulators.py` (`monte_carlo_metrics`), per case over the sampling instants
+$t_k = k\,dt$ while the case is still running (status OK before the step; a failed case's
+frozen state is not counted), with
 $e_k = y(t_k) - y_d(t_k)$ and $W = \{k : t_k \ge T_s\}$ the window after `settle_time`
 $T_s$:
 
@@ -34,14 +35,11 @@ RMS values over an empty window (a case failed before $T_s$) are NaN.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 
-import equinox as eqx
-import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Bool, Float
 
+from ._accumulators import monte_carlo_metrics
 from ._gains import describe_gains
 from ._model import OUTPUT_NAMES
 from ._plots import colormap, new_figure
@@ -84,134 +82,11 @@ SCALAR_METRICS = (
 """Scalar summaries derived per case (see `scalar_metrics`)."""
 
 
-class MetricsAccumulator(eqx.Module):
-    """Running sums, peaks and counters of one case (the metrics part of the scan carry)."""
-
-    n_window: Float[Array, ""]
-    sum_e2: Float[Array, "4"]
-    peak_e: Float[Array, "4"]
-    last_exceed: Float[Array, ""]
-    n_full: Float[Array, ""]
-    sum_est2: Float[Array, "4 4"]
-    sum_dist2: Float[Array, "4"]
-    peak_tilt: Float[Array, ""]
-    force_prev: Float[Array, "4"]
-    has_prev: Bool[Array, ""]
-    force_max: Float[Array, "4"]
-    force_min: Float[Array, "4"]
-    force_tv: Float[Array, "4"]
-
-    @classmethod
-    def zeros(cls) -> MetricsAccumulator:
-        z4 = jnp.zeros(4, jnp.float64)
-        z = jnp.zeros((), jnp.float64)
-        return cls(
-            n_window=z, sum_e2=z4, peak_e=z4, last_exceed=jnp.asarray(-jnp.inf),
-            n_full=z, sum_est2=jnp.zeros((4, 4), jnp.float64), sum_dist2=z4, peak_tilt=z,
-            force_prev=z4, has_prev=jnp.asarray(False), force_max=jnp.full(4, -jnp.inf),
-            force_min=jnp.full(4, jnp.inf), force_tv=z4,
-        )  # fmt: skip
-
-    def update(
-        self,
-        signals,
-        t: Float[Array, ""],
-        alive: Bool[Array, ""],
-        settle_time: float,
-        band: float,
-        full: bool,
-    ) -> MetricsAccumulator:
-        """Fold in one step at time `t`: `signals` is the step's `Signals` (`full`: with the
-        ground-truth errors) or its cheap `StepSummary`."""
-        e = signals.tracking_error
-        win = alive & (t >= settle_time)
-        w = jnp.where(win, 1.0, 0.0)
-        exceed = alive & (jnp.max(jnp.abs(e[:3])) > band)
-        if hasattr(signals, "tilt"):
-            tilt = signals.tilt
-        else:
-            tilt = jnp.maximum(jnp.abs(signals.state[4]), jnp.abs(signals.state[5]))
-        f = signals.rotor_forces
-        tv_on = alive & self.has_prev
-        new = dict(
-            n_window=self.n_window + w,
-            sum_e2=self.sum_e2 + w * e**2,
-            peak_e=jnp.where(win, jnp.maximum(self.peak_e, jnp.abs(e)), self.peak_e),
-            last_exceed=jnp.where(exceed, t, self.last_exceed),
-            peak_tilt=jnp.where(alive, jnp.maximum(self.peak_tilt, tilt), self.peak_tilt),
-            force_prev=jnp.where(alive, f, self.force_prev),
-            has_prev=self.has_prev | alive,
-            force_max=jnp.where(alive, jnp.maximum(self.force_max, f), self.force_max),
-            force_min=jnp.where(alive, jnp.minimum(self.force_min, f), self.force_min),
-            force_tv=self.force_tv + jnp.where(tv_on, jnp.abs(f - self.force_prev), 0.0),
-        )
-        acc = dataclasses.replace(self, **new)
-        return acc.update_full(signals, t, alive, settle_time) if full else acc
-
-    def update_full(
-        self, signals, t: Float[Array, ""], alive: Bool[Array, ""], settle_time: float
-    ) -> MetricsAccumulator:
-        """Fold in the ground-truth errors of a logged step's `Signals` at time `t` (the
-        estimation and disturbance-estimate errors); `update(..., full=True)` does this
-        after the per-step terms."""
-        w = jnp.where(alive & (t >= settle_time), 1.0, 0.0)
-        est = signals.estimates[:, :4]  # (output, order)
-        true = signals.true_derivatives[:4].T  # (output, order)
-        d_est = (est - true) ** 2
-        d_est = d_est.at[3, 2:].set(0.0)
-        d_dist = (signals.disturbance_estimate - signals.lumped_disturbance) ** 2
-        return dataclasses.replace(
-            self,
-            n_full=self.n_full + w,
-            sum_est2=self.sum_est2 + w * d_est,
-            sum_dist2=self.sum_dist2 + w * d_dist,
-        )
-
-    def finalize(self, status, fail_time, dt: float, duration: float) -> dict[str, Array]:
-        """The per-case metrics (see the module docstring) of a horizon of `duration` s."""
-        nw = jnp.where(self.n_window > 0, self.n_window, jnp.nan)
-        nf = jnp.where(self.n_full > 0, self.n_full, jnp.nan)
-        est = jnp.sqrt(self.sum_est2 / nf)
-        est = est.at[3, 2:].set(jnp.nan)
-        settle = jnp.where(jnp.isfinite(self.last_exceed), self.last_exceed + dt, 0.0)
-        settle = jnp.where(settle > duration - 0.5 * dt, jnp.inf, settle)  # never settled
-        failed = status != 0
-        return {
-            "status": status,
-            "fail_time": fail_time,
-            "tracking_rms": jnp.sqrt(self.sum_e2 / nw),
-            "tracking_peak": jnp.where(self.n_window > 0, self.peak_e, jnp.nan),
-            "tracking_rms_position": jnp.sqrt(jnp.sum(self.sum_e2[:3]) / nw),
-            "settling_time": jnp.where(failed, jnp.inf, settle),
-            "estimation_rms": est,
-            "disturbance_rms": jnp.sqrt(self.sum_dist2 / nf),
-            "peak_tilt": self.peak_tilt,
-            "rotor_force_max": self.force_max,
-            "rotor_force_min": self.force_min,
-            "rotor_force_tv": self.force_tv,
-        }
-
-
-METRIC_DIMS = {
-    "status": (),
-    "fail_time": (),
-    "tracking_rms": ("output",),
-    "tracking_peak": ("output",),
-    "tracking_rms_position": (),
-    "settling_time": (),
-    "estimation_rms": ("output", "order"),
-    "disturbance_rms": ("output",),
-    "peak_tilt": (),
-    "rotor_force_max": ("rotor",),
-    "rotor_force_min": ("rotor",),
-    "rotor_force_tv": ("rotor",),
-}
-METRIC_UNITS = {
-    "status": "1", "fail_time": "s", "tracking_rms": "m, rad", "tracking_peak": "m, rad",
-    "tracking_rms_position": "m", "settling_time": "s", "estimation_rms": "m/s^k, rad/s^k",
-    "disturbance_rms": "m/s^4, rad/s^2", "peak_tilt": "rad", "rotor_force_max": "N",
-    "rotor_force_min": "N", "rotor_force_tv": "N",
-}  # fmt: skip
+_MC = monte_carlo_metrics(0.0, 0.0)
+METRIC_DIMS = {"status": (), "fail_time": (), **_MC.value_dims}
+"""The Monte Carlo dataset's metric variables and their dimensions beyond ``case``: the
+loop's status and failure time, then the values of `monte_carlo_metrics`."""
+METRIC_UNITS = {"status": "1", "fail_time": "s", **_MC.value_units}
 SCALAR_UNITS = {
     "tracking_rms_position": "m", "tracking_peak_position": "m", "settling_time": "s",
     "peak_tilt": "rad", "rotor_force_tv_total": "N", "rotor_force_max_all": "N",

@@ -68,8 +68,9 @@ import xarray as xr
 from jax.sharding import Mesh, PartitionSpec
 from jaxtyping import Array, Float
 
+from ._accumulators import monte_carlo_metrics
 from ._compile import backend_compiler_options
-from ._controller import ControllerGains
+from ._controller import ControllerGains, FeedbackLinearization
 from ._dataset import write_dataset
 from ._disturbances import (
     AerodynamicDrag,
@@ -90,7 +91,6 @@ from ._gains import (
 from ._metrics import (
     METRIC_DIMS,
     METRIC_UNITS,
-    MetricsAccumulator,
     decimated_steps,
     plot_distributions,
     plot_error_bands,
@@ -222,14 +222,15 @@ def build_case(
     )
     loop = ClosedLoop(
         nominal=nominal,
-        controller=controller,
+        controller=FeedbackLinearization(
+            gains=controller, state=inner_state(statics["loop.inner_state"]),
+            compensate_disturbance=bool(statics["loop.compensate_disturbance"]),
+        ),  # fmt: skip
         observer=derivative_source(
             statics["loop.derivative_source"], observer,
             high_gain_epsilon=s["loop.high_gain_epsilon"], eso_bandwidth=s["loop.eso_bandwidth"],
         ),  # fmt: skip
         reference=SmoothReference(),
-        inner_state=inner_state(statics["loop.inner_state"]),
-        compensate_disturbance=bool(statics["loop.compensate_disturbance"]),
         tilt_limit=s["loop.tilt_limit"],
         divergence_bound=s["loop.divergence_bound"],
     )
@@ -305,12 +306,14 @@ def case_metrics(
     band = float(statics["metrics.settling_band"])
     process = wind_process(case, config)
 
+    metric = monte_carlo_metrics(settle, band)
+
     def step(c, k, k0):
         carry, acc, e_start = c
         alive = carry.status == STATUS_OK
         t = jnp.asarray(k, jnp.float64) * config.dt
         carry, summary, record = _step(loop, case, config, carry, k, process)
-        acc = acc.update(summary, t, alive, settle, band, full=False)
+        acc = metric.update(acc, summary, t, alive)
         e_start = jnp.where(k == k0, summary.tracking_error, e_start)  # the trace: block starts
         return (carry, acc, e_start), (record, alive)
 
@@ -322,13 +325,14 @@ def case_metrics(
         )
         # The ground-truth metrics of the block's drawn step (`decimated_steps`).
         signals = _signals(loop, case, config, k_gt, record)
-        acc = acc.update_full(signals, signals.t, alive, settle)
+        acc = metric.update_logged(acc, signals, signals.t, alive)
         return (carry, acc), e_start
 
-    c0 = (initial_state(loop, case, process), MetricsAccumulator.zeros())
+    c0 = (initial_state(loop, case, process), metric.init())
     steps = jnp.asarray(decimated_steps(config.n_logs, every))
     (final, acc), trace = jax.lax.scan(block, c0, (jnp.arange(config.n_logs), steps))
-    return acc.finalize(final.status, final.fail_time, config.dt, config.duration), trace
+    values = metric.finalize(acc, final.status, final.fail_time, config)
+    return {"status": final.status, "fail_time": final.fail_time, **values}, trace
 
 
 def _pole_gains(p, q):

@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import ArrayLike
 
+from ._controller import FeedbackLinearization
 from ._dataset import trajectory_dataset
 from ._disturbances import (
     READINGS,
@@ -132,9 +133,9 @@ def paper_loop(
             HOSMObserver(filter_time_constant=filter_time_constant, discretization=discretization),
         ),
         reference=SmoothReference(),
-        inner_state=_named_inner_state(inner_state),
-        compensate_disturbance=compensate_disturbance,
-    )
+        controller=FeedbackLinearization(state=_named_inner_state(inner_state),
+                                         compensate_disturbance=compensate_disturbance),
+    )  # fmt: skip
 
 
 def paper_case(

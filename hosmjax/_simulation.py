@@ -28,10 +28,9 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float, Int, PyTree
 
 from ._compile import backend_compiler_options
-from ._controller import ControllerGains, inner_loop, outer_loop
+from ._controller import AbstractController, FeedbackLinearization, top_derivative
 from ._disturbances import AbstractDisturbance, NoDisturbance
-from ._fastmath import cos
-from ._lie import flow_derivatives, lie_terms
+from ._lie import flow_derivatives
 from ._model import (
     QuadrotorParams,
     _quadrotor_rhs_parts,
@@ -41,7 +40,6 @@ from ._model import (
     rotor_forces,
 )
 from ._observer import HOSMObserver
-from ._reconstruction import AbstractInnerState, ReconstructedState
 from ._references import AbstractReference, SmoothReference
 from ._solvers import RK4
 from ._sources import AbstractDerivativeSource
@@ -154,11 +152,6 @@ def true_output_derivatives(
     return flow_derivatives(field, lambda tx_: tx_[1:5], tx, 4)  # (x0, y0, z0, psi): a slice
 
 
-def _top_derivative(derivs: Float[Array, "5 4"]) -> Float[Array, "4"]:
-    """$(x_0'''', y_0'''', z_0'''', \\psi'')$ from rows of derivatives."""
-    return jnp.concatenate([derivs[4, :3], derivs[2, 3:4]])
-
-
 # --------------------------------------------------------------------------------------
 # Configuration
 # --------------------------------------------------------------------------------------
@@ -170,33 +163,25 @@ class ClosedLoop(eqx.Module):
 
     - `nominal`: the controller's model parameters (the Lie terms and reconstruction use
       them; the plant's true parameters live in `Case`).
-    - `controller`: outer-loop gains $\lambda$ (`ControllerGains`).
+    - `controller`: the controller (`AbstractController`): the paper's feedback
+      linearization (`FeedbackLinearization`, the default: the outer loop's gains $\lambda$,
+      the state its inner loop linearizes on, `ReconstructedState()` by (24)-(27) or
+      `TrueState()`, whether it subtracts the disturbance estimate, its singularity
+      thresholds), or a design of one's own.
     - `observer`: the derivative source (`AbstractDerivativeSource`): the paper's
       observer (`HOSMObserver`, the default), `TrueDerivatives()` ($L_f^k h$ at the true
       state, idealised), `FiniteDifferences()` (backward differences of the last four
       measurements: the plain baseline against which the observer's chattering is judged),
       or a design of one's own.
-    - `inner_state`: the state the inner loop linearizes on (`AbstractInnerState`):
-      `ReconstructedState()` ((24)-(27) from the derivative source's estimates, the
-      default) or `TrueState()`.
-    - `compensate_disturbance` (static): subtract the source's disturbance estimate
-      $\hat\xi$ in (14) (zeros for a source that has none).
-    - `zeta_min` [N] $> 0$: thrust below which $\Delta$ counts as singular (default 0.1).
-    - `cos_min` in $(0, 1)$: $\cos\theta$ or $\cos\phi$ of the inner-loop state below which
-      $\Delta$ counts as singular (default 0.01, about 89.4 deg).
     - `tilt_limit` [rad] in $(0, \pi/2]$: true roll or pitch beyond it fails the case
       (default 1.4).
     - `divergence_bound` [m] $> 0$: tracking error beyond it fails the case (default 100).
     """
 
     nominal: QuadrotorParams = QuadrotorParams()
-    controller: ControllerGains = ControllerGains()
+    controller: AbstractController = FeedbackLinearization()
     observer: AbstractDerivativeSource = HOSMObserver()
     reference: AbstractReference = SmoothReference()
-    inner_state: AbstractInnerState = ReconstructedState()
-    compensate_disturbance: bool = eqx.field(default=True, static=True)
-    zeta_min: Float[Array, ""] = eqx.field(default=0.1, converter=jnp.asarray)
-    cos_min: Float[Array, ""] = eqx.field(default=0.01, converter=jnp.asarray)
     tilt_limit: Float[Array, ""] = eqx.field(default=1.4, converter=jnp.asarray)
     divergence_bound: Float[Array, ""] = eqx.field(default=100.0, converter=jnp.asarray)
 
@@ -206,13 +191,11 @@ class ClosedLoop(eqx.Module):
                 "ClosedLoop.observer must be an AbstractDerivativeSource (HOSMObserver, "
                 f"TrueDerivatives, FiniteDifferences or one's own); got {type(self.observer)}"
             )
-        if not isinstance(self.inner_state, AbstractInnerState):
+        if not isinstance(self.controller, AbstractController):
             raise TypeError(
-                "ClosedLoop.inner_state must be an AbstractInnerState (ReconstructedState(), "
-                f"TrueState() or one's own); got {self.inner_state!r}"
+                "ClosedLoop.controller must be an AbstractController (FeedbackLinearization "
+                f"or one's own); got {type(self.controller)}"
             )
-        check_range("ClosedLoop.zeta_min", self.zeta_min, low=0.0)
-        check_range("ClosedLoop.cos_min", self.cos_min, low=0.0, high=1.0)
         check_range(
             "ClosedLoop.tilt_limit", self.tilt_limit, low=0.0, high=math.pi / 2,
             high_inclusive=True,
@@ -457,22 +440,8 @@ def _step(loop, case, config, carry, k, wind_process):
     source = loop.observer
     y_est = source.estimates(obs, y_meas, dt, x, loop.nominal)
     xi_hat = source.disturbance_estimate(obs)
-    err = y_est - yd.T
-    err = err.at[3, 2:].set(0.0)
-    zf = xi_hat if loop.compensate_disturbance else jnp.zeros(4, x.dtype)
-    v = outer_loop(loop.controller, err, _top_derivative(yd), zf)
-
-    x_in, rec_ok = _inner_state(loop, x, y_est)
-    b, delta = lie_terms(x_in, loop.nominal)
-    ok = (
-        rec_ok
-        & (jnp.abs(x_in[12]) > loop.zeta_min)
-        & (cos(x_in[4]) > loop.cos_min)
-        & (cos(x_in[5]) > loop.cos_min)
-        & jnp.all(jnp.isfinite(delta))
-        & jnp.all(jnp.isfinite(b))
-    )
-    ubar = inner_loop(b, delta, v, ok)
+    action = loop.controller(y_est, yd, xi_hat, x, loop.nominal)
+    v, ubar, ok = action.virtual_input, action.inputs, action.ok
 
     obs_new, raw = source.step(obs, y_meas, v, dt)
     if wind_process is None:
@@ -530,11 +499,6 @@ def _controls_and_forces(x, ubar, params):
     return controls, rotor_forces(controls, params)
 
 
-def _inner_state(loop: ClosedLoop, x, y_est):
-    """The state the inner loop uses (`loop.inner_state`) and whether it is defined."""
-    return loop.inner_state(x, y_est, loop.nominal)
-
-
 def _fast_signals(case: Case, rec: _StepRecord):
     """The signals of a step whose block extremes `Signals` carries: rotor forces and
     disturbance estimate."""
@@ -569,10 +533,10 @@ def _signals(
         rotor_forces=forces,
         injections=rec.injections,
         disturbance_estimate=rec.disturbance_estimate,
-        lumped_disturbance=_top_derivative(true_der) - rec.virtual_input,
+        lumped_disturbance=top_derivative(true_der) - rec.virtual_input,
         # rebuilt from the record (the same function of the same inputs): keeping the (14,)
         # array in the record would make every step materialize it
-        inner_state=_inner_state(loop, x, rec.estimates)[0],
+        inner_state=loop.controller.inner_state(rec.estimates, x, loop.nominal),
         status=rec.status,
         rotor_forces_min=forces_lo,
         rotor_forces_max=forces_hi,

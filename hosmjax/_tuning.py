@@ -53,9 +53,10 @@ surrogate's (FO) one in every estimator but the pure ZO one.
 **Steps and exact-loop acceptance** (`tune_gradient`). Near the chattering limit, a step that
 lowers the other terms would raise the chattering into a penalty far steeper than they are;
 the step direction is then the objective's gradient with its component along the chattering
-gradient removed (gradient projection onto the constraint's tangent), plus the penalty's own
-gradient beyond the limit. An optax transformation (default: the direction normalised) turns it
-into a step, and `optax.scale_by_backtracking_linesearch` sets its length with the *exact*
+gradient removed (gradient projection onto the constraint's tangent; optionally tilted back
+from the limit, `restore`), plus the penalty's own gradient beyond the limit. An optax
+transformation (default: the direction normalised) turns it into a step, and
+`optax.scale_by_backtracking_linesearch` sets its length with the *exact*
 loop's training objective as the line search's value; a step is kept only if that objective
 falls, so the exact training objective is monotone over accepted steps by construction. The
 pathwise derivative of a case through a long chattering horizon can blow up (its
@@ -91,8 +92,17 @@ import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import optax
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from jaxtyping import Array, Float
 
+from ._accumulators import (
+    ControlEffort,
+    MetricChain,
+    PeakPositionError,
+    RotorForceVariation,
+    StateEstimationError,
+    TrackingError,
+)
 from ._compile import backend_compiler_options
 from ._differentiator import SMOOTHING_MODES
 from ._gains import TUNABLE, TunableGains, save_gains, tune_mask
@@ -167,7 +177,8 @@ def run_metrics(
     segment: int | None = None,
     checkpoint: bool = True,
 ) -> CaseMetrics:
-    r"""Simulate one case and accumulate the tuning metrics on the fly (no trajectory kept).
+    r"""Simulate one case and accumulate the tuning metrics on the fly (no trajectory kept),
+    by the metric classes the Monte Carlo engine uses too (`tuning_metrics`).
 
     The rotor forces' total variation is summed over every sampling step with the exact
     $|\cdot|$ (its derivative is the bounded $\operatorname{sign}$); only the observer's
@@ -184,24 +195,15 @@ def run_metrics(
     k_settle = int(round(settle / config.dt))
     obs = loop.observer
     absolute = isinstance(obs, HOSMObserver) and obs.smoothing_mode == "absolute"
-    eps = obs.smoothing if absolute else 0.0
+    metric = tuning_metrics(settle, obs.smoothing if absolute else 0.0)
 
     def step(c, k):
         carry, acc = c
         carry, out = control_step(loop, case, config, carry, k, False, process)
-        e2 = jnp.sum(out.tracking_error[:3] ** 2)
-        after = k >= k_settle
-        ok = out.status == STATUS_OK
-        acc = {
-            "se": acc["se"] + jnp.where(after & ok, e2, 0.0),
-            "peak": jnp.maximum(acc["peak"], jnp.where(after & ok, jnp.sqrt(e2), 0.0)),
-            "est": acc["est"] + jnp.where(ok, jnp.sum(out.estimation_error**2), 0.0),
-            "effort": acc["effort"] + jnp.where(ok, jnp.sum(out.inputs**2), 0.0),
-            "tv": acc["tv"]
-            + jnp.where((k > 0) & ok, jnp.sum(_abs(out.rotor_forces - acc["prev"], eps)), 0.0),
-            "prev": out.rotor_forces,
-        }
-        return (carry, acc), None
+        t = jnp.asarray(k, jnp.float64) * config.dt
+        # a step counts while the case still runs after it: the failing step's values
+        # (a singular inner loop's forces) never enter the objective or its gradient
+        return (carry, metric.update(acc, out, t, out.status == STATUS_OK)), None
 
     if checkpoint:
         step = jax.checkpoint(step)
@@ -212,31 +214,32 @@ def run_metrics(
 
     if checkpoint and segment < n:
         seg = jax.checkpoint(seg)
-    zero = jnp.zeros((), jnp.float64)
-    acc0 = {"se": zero, "peak": zero, "est": zero, "effort": zero, "tv": zero,
-            "prev": jnp.zeros(4, jnp.float64)}  # fmt: skip
-    (final, acc), _ = jax.lax.scan(seg, (initial_state(loop, case, process), acc0),
+    (final, acc), _ = jax.lax.scan(seg, (initial_state(loop, case, process), metric.init()),
                                    jnp.arange(n // segment))  # fmt: skip
+    values = metric.finalize(acc, final.status, final.fail_time, config)
     duration = n * config.dt
     failed = final.status != STATUS_OK
     lost = jnp.where(failed, 1.0 - jnp.minimum(final.fail_time, duration) / duration, 0.0)
+    tracking = acc[0]  # `TrackingError`'s sums: the mean over the whole window, failed or not
     return CaseMetrics(
-        mse_tracking=acc["se"] / max(n - k_settle, 1),
-        peak_tracking=acc["peak"],
-        mse_estimation=acc["est"] / n,
-        mean_effort=acc["effort"] / n,
-        chattering=acc["tv"] / duration,
+        mse_tracking=jnp.sum(tracking["sum_e2"][:3]) / max(n - k_settle, 1),
+        peak_tracking=values["tracking_peak_norm"],
+        mse_estimation=values["estimation_mse"],
+        mean_effort=values["mean_effort"],
+        chattering=jnp.sum(values["rotor_force_tv"]) / duration,
         failed=failed,
         lost_fraction=lost,
     )
 
 
-def _abs(x, eps: float):
-    r"""$|x|$, or its smooth surrogate $\sqrt{x^2 + \varepsilon^2} - \varepsilon$ when
-    $\varepsilon > 0$."""
-    if eps > 0.0:
-        return jnp.sqrt(x * x + eps * eps) - eps
-    return jnp.abs(x)
+def tuning_metrics(settle_time: float, smoothing: float = 0.0) -> MetricChain:
+    """The metrics of the tuning objective (`run_metrics`): the tracking error after
+    `settle_time` (its sums first), its peak norm, the state-estimation error and the control
+    effort of every step, and the rotor forces' total variation over every step (`smoothing`:
+    `RotorForceVariation`)."""
+    return MetricChain((TrackingError(settle_time), PeakPositionError(settle_time),
+                        StateEstimationError(), ControlEffort(),
+                        RotorForceVariation(smoothing)))  # fmt: skip
 
 
 def case_objective(m: CaseMetrics, w: ObjectiveWeights) -> Array:
@@ -308,6 +311,25 @@ def _n(cases: Case) -> int:
 
 def _tile(cases: Case, k: int) -> Case:
     return jax.tree_util.tree_map(lambda a: jnp.concatenate([a] * k, axis=0), cases)
+
+
+def shard_cases(cases: Case, devices=None) -> Case:
+    """A batch of cases laid out over `devices` (default: every local device) along its case
+    axis (`jax.sharding.NamedSharding` over a 1-D mesh named ``"case"``), so that every
+    jitted tuning program taking it runs its cases in parallel, one share per device
+    (XLA's partitioner splits the vmapped loop; the batch's sums become reductions across
+    devices). A batch whose size the number of devices does not divide, or a single device,
+    leaves it as it is. The values are those of the unsharded batch up to the order of the
+    batch sums (`tests/test_tuning.py`)."""
+    devices = jax.local_devices() if devices is None else list(devices)
+    n = _n(cases)
+    if len(devices) < 2 or n % len(devices):
+        return cases
+    sharding = NamedSharding(Mesh(np.array(devices), ("case",)), PartitionSpec("case"))
+    return jax.tree_util.tree_map(
+        lambda a: jax.device_put(a, sharding) if eqx.is_array(a) and a.ndim >= 1
+        and a.shape[0] == n else a, cases,
+    )  # fmt: skip
 
 
 class Tuner(eqx.Module):
@@ -513,12 +535,19 @@ def clip_rows(rows: Float[Array, "N d"], clip: float) -> tuple[Array, Array]:
 
 
 def projected_direction(grad, chattering_grad, chattering, w: ObjectiveWeights,
-                        margin: float = 0.02):  # fmt: skip
+                        margin: float = 0.02, restore: float = 0.0):  # fmt: skip
     r"""The descent direction's gradient under the chattering constraint (module docstring):
     within `margin` of the limit (or beyond it), the component of `grad` along the chattering
     gradient $n$ is removed when descending `grad` would raise the chattering
     ($\langle g, n\rangle < 0$), and the penalty's gradient is added beyond the limit. Without
-    a limit, or far below it, `grad` itself; a NaN `chattering` (unknown) counts as near."""
+    a limit, or far below it, `grad` itself; a NaN `chattering` (unknown) counts as near.
+
+    `restore` $\beta \ge 0$ adds a restoration component to a projected direction (Rosen's
+    gradient projection with a correction step): $g_t + \beta\, s\, \|g_t\|\, \hat n$ with
+    $g_t$ the projected gradient and $s = \operatorname{clip}((r - 1 + m)/m, 0, 1)$ the depth
+    of the chattering ratio $r$ into the margin $m$, so that a step tilts back from the limit
+    (it lowers the chattering to first order) the closer it is, instead of sliding along a
+    curved limit and out of it."""
     if w.chattering_limit <= 0:
         return grad, jnp.asarray(False)
     ratio = chattering / w.chattering_limit
@@ -527,7 +556,11 @@ def projected_direction(grad, chattering_grad, chattering, w: ObjectiveWeights,
     n = chattering_grad / jnp.maximum(nrm, 1e-300)
     along = jnp.dot(grad, n)
     project = near & (along < 0) & (nrm > 0)
-    g = jnp.where(project, grad - along * n, grad)
+    tangent = grad - along * n
+    depth = jnp.clip((ratio - 1.0 + margin) / margin, 0.0, 1.0)
+    depth = jnp.where(jnp.isfinite(depth), depth, 1.0)
+    tangent = tangent + restore * depth * jnp.linalg.norm(tangent) * n
+    g = jnp.where(project, tangent, grad)
     penalty = 2 * w.chattering_penalty * jnp.maximum(ratio - 1, 0) / w.chattering_limit
     return g + jnp.where(jnp.isfinite(penalty), penalty, 0.0) * chattering_grad, project
 
@@ -553,12 +586,13 @@ def _population_program(tuner, template, frozen, rows, cases):
     return _finite(jax.vmap(tuner.batch)(j.reshape(p, n), tv.reshape(p, n)))
 
 
-def _estimate_program(tuner, template, frozen, v, key, w, cases, which, sigma, clip, margin):
+def _estimate_program(tuner, template, frozen, v, key, w, cases, which, sigma, clip, margin,
+                      restore):  # fmt: skip
     unravel = jax.flatten_util.ravel_pytree(template)[1]
     est = estimate_gradient(tuner, v, unravel, frozen, cases, key, estimator=which,
                             sigma=sigma, weights=w, clip=clip)  # fmt: skip
     g, projected = projected_direction(est["grad"], est["chattering_grad"], est["chattering"],
-                                       tuner.weights, margin)  # fmt: skip
+                                       tuner.weights, margin, restore)  # fmt: skip
     return g, projected, est
 
 
@@ -735,7 +769,9 @@ def tune_gradient(
     explode: float = 0.25,
     max_backtracking: int = 3,
     max_step_scale: float = 4.0,
+    min_step_scale: float = 1e-3,
     margin: float = 0.02,
+    restore: float = 0.0,
     mask: TunableGains | None = None,
     eval_every: int = 1,
     seed: int = 0,
@@ -743,26 +779,29 @@ def tune_gradient(
     checkpoint: str | Path | None = None,
 ) -> tuple[TunableGains, list[dict]]:
     """Gradient tuning with exact-loop acceptance (module docstring). Each iteration: the
-    gradient by `estimator`, projected under the chattering constraint
-    (`projected_direction`); a step from `optimizer` (default: the direction normalised to
-    `step_size`, in the log-gain coordinates; any optax transformation, e.g. `optax.adam`);
-    its length by optax's backtracking line search on the exact training objective (up to
-    `max_step_scale` times the optimizer's step, halved up to `max_backtracking` times,
-    doubled after each step); the step kept only if that objective falls (after a rejected
-    step, a deterministic estimator's gradient is reused and the line search goes on from its
-    shortened step). Per-case gradients are clipped at `clip` times their median norm
-    (`clip_rows`). Where the pathwise derivative explodes (more than a fraction `explode` of
-    the cases clipped, or the gradient a thousand times longer than the first one) or two
-    line searches along one gradient have failed, that iteration's direction is the exact
-    loop's zeroth-order estimate instead (`estimator` "zeroth"; the row's `estimator`
-    records it, and `exploded` the iterations where the FO gradient was computed and
-    discarded). After an explosion the FO gradient is not computed again for one iteration,
-    then two, four, ... while it keeps exploding (the back-off is reset by an FO gradient
-    that does not explode), so a regime where the pathwise derivative is useless costs the
-    ZO estimate alone. Runs until `steps`
-    iterations or `budget_s` seconds of wall time (compilation included; at least one
-    iteration), validating every `eval_every` accepted steps. Returns the best validated gains
-    and the history (one row per iteration, `train` the exact objective after it).
+    gradient by `estimator`, projected under the chattering constraint (`projected_direction`);
+    a step from `optimizer` (default: the direction normalised to `step_size`, in the log-gain
+    coordinates; any optax transformation, e.g. `optax.adam`); its length by optax's
+    backtracking line search on the exact training objective (up to `max_step_scale` times the
+    optimizer's step, halved up to `max_backtracking` times, doubled after each step); the step
+    kept only if that objective falls (after a rejected step, a deterministic estimator's
+    gradient is reused and the line search goes on from its shortened step). Within `margin` of
+    the chattering limit the direction can tilt back from it by `restore`
+    (`projected_direction`; 0, no tilt, by default). A line search whose step has shrunk below
+    `min_step_scale` times the optimizer's is started afresh (its state re-initialised) at the
+    next iteration. Per-case gradients are clipped at `clip`
+    times their median norm (`clip_rows`). Where the pathwise derivative explodes (more than a
+    fraction `explode` of the cases clipped, or the gradient a thousand times longer than the
+    first one) or two line searches along one gradient have failed, that iteration's direction
+    is the exact loop's zeroth-order estimate instead (`estimator` "zeroth"; the row's
+    `estimator` records it, and `exploded` the iterations where the FO gradient was computed and
+    discarded). After an explosion the FO gradient is not computed again for one iteration, then
+    two, four, ... while it keeps exploding (the back-off is reset by an FO gradient that does
+    not explode), so a regime where the pathwise derivative is useless costs the ZO estimate
+    alone. Runs until `steps` iterations or `budget_s` seconds of wall time (compilation
+    included; at least one iteration), validating every `eval_every` accepted steps. Returns the
+    best validated gains and the history (one row per iteration, `train` the exact objective
+    after it).
 
     `checkpoint`: a file the whole state (iterate, optimiser and line-search state, random
     key, history, best gains) is written to after every iteration; if it exists, the run
@@ -775,7 +814,7 @@ def tune_gradient(
     opt = _step_rule(step_size, max_backtracking, max_step_scale, optimizer)
 
     def estimate(v, key, w, cases, which):
-        return ev.run(_estimate_program, v, key, w, cases, which, sigma, clip, margin)
+        return ev.run(_estimate_program, v, key, w, cases, which, sigma, clip, margin, restore)
 
     def update(v, state, g, value, cases, inv):
         return ev.run(_update_program, opt, v, state, g, value, cases, inv)
@@ -881,6 +920,10 @@ def tune_gradient(
                 ev.sims += 1
             if accepted % eval_every == 0:
                 row["valid"] = ev.validate(v, value)
+        if float(lr) < min_step_scale:  # the line search's step has shrunk to nothing
+            with jax.numpy_dtype_promotion("standard"):
+                state = opt.init(v)
+            row["restarted"] = True
         row["train"] = value
         ev.record(**row)
         save()
@@ -1251,10 +1294,11 @@ def _read_tuning_file(path) -> str:
         raise ValueError(f"the tuning file {path} is not UTF-8 text") from None
 
 
-def tuning_problem(path: str | Path, **overrides) -> TuningProblem:
+def tuning_problem(path: str | Path, *, devices=None, **overrides) -> TuningProblem:
     """Read a tuning file (options overridden by keyword, None leaving one as it is) and build
     its batches: training and validation cases from the study's seed, held-out cases from
-    another seed, spread evenly over the study's grid points."""
+    another seed, spread evenly over the study's grid points, each laid out over `devices`
+    (default: every local device; `shard_cases`)."""
     text = _read_tuning_file(path)
     opts, study = parse_tuning(text)
     for k, v in overrides.items():
@@ -1289,6 +1333,7 @@ def tuning_problem(path: str | Path, **overrides) -> TuningProblem:
     paper_tv = float(np.mean(np.asarray(ref.chattering)))
     limit = opts["chattering_ratio"] * paper_tv if opts["chattering_ratio"] > 0 else 0.0
     weights = dataclasses.replace(weights, chattering_limit=limit)
+    train, valid, test = (shard_cases(c, devices) for c in (train, valid, test))
     return TuningProblem(opts=opts, study=study, base=base, train=train, valid=valid, test=test,
                          config=config, weights=weights, start=start, mask=mask,
                          paper_chattering=paper_tv)  # fmt: skip

@@ -1,5 +1,8 @@
-"""Outer-loop gains from poles, the outer and inner loops."""
+"""Outer-loop gains from poles, the outer and inner loops, and controllers as classes: the
+paper's `FeedbackLinearization` and controllers of one's own through the same loop."""
 
+import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -76,3 +79,57 @@ def test_block_solve_matches_lapack():
         want = np.linalg.solve(np.asarray(delta), r)
         got = np.asarray(solve_decoupling(delta, jnp.asarray(r)))
         np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-14)
+
+
+class _Wrapped(hj.AbstractController):
+    """A controller of one's own that hands every step to the paper's."""
+
+    inner: hj.FeedbackLinearization
+
+    def __call__(self, estimates, reference, disturbance_estimate, x, nominal):
+        return self.inner(estimates, reference, disturbance_estimate, x, nominal)
+
+    def inner_state(self, estimates, x, nominal):
+        return self.inner.inner_state(estimates, x, nominal)
+
+
+class _Clipped(hj.AbstractController):
+    """A controller of one's own: the paper's, with the virtual input clipped to `bound`."""
+
+    inner: hj.FeedbackLinearization
+    bound: jax.Array
+
+    def __call__(self, estimates, reference, disturbance_estimate, x, nominal):
+        a = self.inner(estimates, reference, disturbance_estimate, x, nominal)
+        v = jnp.clip(a.virtual_input, -self.bound, self.bound)
+        ok = a.ok
+        b, delta = hj.lie_terms(a.inner_state, nominal)
+        return hj.ControlAction(virtual_input=v, inputs=hj.inner_loop(b, delta, v, ok), ok=ok,
+                                inner_state=a.inner_state)  # fmt: skip
+
+
+def test_controllers_of_ones_own_run_through_the_loop():
+    """A wrapper of the paper's controller gives the paper's loop bitwise (states, inputs, the
+    logged inner-loop state); a controller that clips the virtual input runs through the same
+    loop and differs exactly where the clip acts; gains files refuse a loop they cannot set."""
+    case = hj.paper_case("c")
+    cfg = hj.SimulationConfig(dt=2e-3, duration=1.0, log_every=5)
+    paper = hj.paper_loop()
+    run = jax.jit(hj.simulate, static_argnums=2)
+    ref = run(paper, case, cfg)
+    wrapped = eqx.tree_at(lambda lp: lp.controller, paper, _Wrapped(inner=paper.controller))
+    same = run(wrapped, case, cfg)
+    for name in ("state", "inputs", "inner_state", "virtual_input"):
+        np.testing.assert_array_equal(getattr(same.trajectory, name),
+                                      getattr(ref.trajectory, name), err_msg=name)  # fmt: skip
+    v = np.asarray(ref.trajectory.virtual_input)
+    loose = _Clipped(inner=paper.controller, bound=jnp.asarray(2.0 * np.abs(v).max()))
+    tight = _Clipped(inner=paper.controller, bound=jnp.asarray(0.5 * np.abs(v).max()))
+    np.testing.assert_array_equal(
+        run(eqx.tree_at(lambda lp: lp.controller, paper, loose), case, cfg).trajectory.state,
+        ref.trajectory.state)  # fmt: skip
+    clipped = run(eqx.tree_at(lambda lp: lp.controller, paper, tight), case, cfg)
+    assert np.all(np.abs(clipped.trajectory.virtual_input) <= float(tight.bound))
+    assert not np.allclose(clipped.trajectory.state, ref.trajectory.state)
+    with pytest.raises(TypeError, match="the paper's controller .FeedbackLinearization."):
+        hj.TunableGains.paper().apply(wrapped)

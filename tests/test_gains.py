@@ -16,8 +16,9 @@ import hosmjax as hj
 def test_paper_gains_give_the_paper_design():
     g = hj.TunableGains.paper()
     loop = g.apply(hj.paper_loop())
-    np.testing.assert_allclose(loop.controller.position, [625.0, 500.0, 150.0, 20.0], rtol=1e-12)
-    np.testing.assert_allclose(loop.controller.yaw, [25.0, 10.0], rtol=1e-12)
+    lam = loop.controller.gains
+    np.testing.assert_allclose(lam.position, [625.0, 500.0, 150.0, 20.0], rtol=1e-12)
+    np.testing.assert_allclose(lam.yaw, [25.0, 10.0], rtol=1e-12)
     np.testing.assert_allclose(loop.observer.gamma, [3.0, 2.5, 1.5, 1.5], rtol=1e-14)
     np.testing.assert_allclose(loop.observer.alpha, [1.1, 1.1], rtol=1e-14)
     back = hj.TunableGains.from_dict(g.to_dict())
@@ -84,8 +85,8 @@ def test_every_candidate_is_hurwitz_and_positive():
         for _ in range(10):
             cand = unravel(flat + jnp.asarray(rng.normal(scale=2.0, size=flat.shape)))
             loop = cand.apply(hj.paper_loop())
-            rows = np.atleast_2d(np.asarray(loop.controller.position))
-            for coeffs in (*rows, np.asarray(loop.controller.yaw)):
+            rows = np.atleast_2d(np.asarray(loop.controller.gains.position))
+            for coeffs in (*rows, np.asarray(loop.controller.gains.yaw)):
                 roots = np.roots(np.concatenate([[1.0], coeffs[::-1]]))
                 assert np.all(roots.real < 0)
             assert np.all(np.asarray(loop.observer.position_gains) > 0)

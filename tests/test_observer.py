@@ -116,7 +116,7 @@ def test_lumped_disturbance_equals_formula_13_with_true_inner_state():
     base = hj.paper_case("a", params=params)
     case = hj.Case(params=params, x0=base.x0, disturbance=dist)
     loop = hj.ClosedLoop(nominal=params, observer=hj.TrueDerivatives(),
-                         inner_state=hj.TrueState())  # fmt: skip
+                         controller=hj.FeedbackLinearization(state=hj.TrueState()))  # fmt: skip
     cfg = hj.SimulationConfig(dt=1e-2, duration=2.0, log_every=10)
     res = jax.jit(hj.simulate, static_argnums=2)(loop, case, cfg)
     tr = res.trajectory

@@ -20,7 +20,7 @@ def _linear_error_solution(loop, x0, ts):
     lie = hj.quadrotor_lie_derivatives(x0, loop.nominal)
     yd = loop.reference.derivatives(jnp.zeros(()), 4)
     e0 = lie.along_f[:4].T - yd[:4].T  # (4 outputs, orders 0..3)
-    lp, ly = loop.controller.position, loop.controller.yaw
+    lp, ly = loop.controller.gains.position, loop.controller.gains.yaw
 
     def field(t, y, args):
         pos, yaw = y
@@ -184,8 +184,12 @@ def test_bad_loop_options_name_the_field():
         hj.ClosedLoop(observer="oracle")
     with pytest.raises(ValueError, match="derivative_source must be one of"):
         hj.derivative_source("oracle", hj.HOSMObserver())
-    with pytest.raises(TypeError, match="ClosedLoop.inner_state must be an AbstractInnerState"):
-        hj.ClosedLoop(inner_state="true")  # a name belongs to a study file: hj.inner_state
+    with pytest.raises(TypeError, match="FeedbackLinearization.state must be an AbstractInner"):
+        hj.FeedbackLinearization(state="true")  # a name belongs to a study file: hj.inner_state
+    with pytest.raises(TypeError, match="ClosedLoop.controller must be an AbstractController"):
+        hj.ClosedLoop(controller=hj.ControllerGains())  # the gains are the controller's field
+    with pytest.raises(ValueError, match="FeedbackLinearization.cos_min"):
+        hj.FeedbackLinearization(cos_min=1.5)
     with pytest.raises(ValueError, match="inner_state must be one of"):
         hj.inner_state("estimated")
     with pytest.raises(ValueError, match="ClosedLoop.tilt_limit"):

@@ -127,6 +127,46 @@ def test_reverse_gradient_matches_central_differences(small_problem):
             assert errs[2] < max(errs[1] / 30, 1e-6), (name, i, errs)
 
 
+_SHARDED = """
+import equinox as eqx, jax, jax.flatten_util, jax.numpy as jnp, numpy as np
+import hosmjax as hj
+jax.config.update("jax_enable_x64", True)
+assert jax.local_device_count() == 2
+cases = hj.stack_cases([hj.paper_case(s) for s in "bcab"])
+cfg = hj.SimulationConfig(dt=2e-3, duration=0.2, log_every=1)
+weights = hj.ObjectiveWeights(settle=0.05, chattering_limit=700.0)
+tuner = hj.Tuner(base=hj.paper_loop(), config=cfg, weights=weights)
+params, frozen = eqx.partition(hj.TunableGains.paper(), hj.tune_mask())
+flat, unravel = jax.flatten_util.ravel_pytree(params)
+w = jnp.full(4, 0.25)
+sharded = hj.shard_cases(cases)
+assert len(jax.tree_util.tree_leaves(sharded)[0].sharding.device_set) == 2
+three = hj.stack_cases([hj.paper_case("a")] * 3)
+assert hj.shard_cases(three) is three  # two devices do not divide three cases: left as is
+exact = eqx.filter_jit(lambda v, c: tuner.exact_loss(eqx.combine(unravel(v), frozen), c))
+grad = eqx.filter_jit(lambda v, c: tuner.case_gradients(v, unravel, frozen, c, w))
+one, two = (exact(flat, c) for c in (cases, sharded))
+np.testing.assert_allclose(two, one, rtol=1e-13)
+g1, g2 = grad(flat, cases), grad(flat, sharded)
+for k in ("values", "rows", "chattering", "chattering_rows"):
+    np.testing.assert_allclose(g2[k], g1[k], rtol=1e-10, atol=1e-14 * np.abs(g1[k]).max())
+print("ok")
+"""
+
+
+def test_sharded_batches_give_the_unsharded_objective_and_gradients(tmp_path):
+    """Batches laid out over two host devices (`shard_cases`, what `tuning_problem` does)
+    give the exact objective and the per-case gradients of the same batch on one device."""
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    out = subprocess.run([sys.executable, "-c", _SHARDED], env=env, capture_output=True,
+                         text=True, timeout=600)  # fmt: skip
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-3000:]
+
+
 @pytest.mark.slow
 def test_reverse_mode_equals_forward_mode(small_problem):
     cases, cfg, weights = small_problem
@@ -188,6 +228,14 @@ def test_projected_direction_slides_along_the_chattering_limit():
     # a descent that lowers the chattering is never projected
     d, projected = hj.projected_direction(-g, n, jnp.asarray(99.0), w)
     assert not bool(projected)
+    # the restoration tilts a projected step back from the limit, in proportion to the depth
+    # of the ratio into the margin (0.99 is halfway into the 2 % margin)
+    d, projected = hj.projected_direction(g, n, jnp.asarray(99.0), w, restore=0.5)
+    assert bool(projected)
+    np.testing.assert_allclose(d, [1.0, 0.5 * 0.5 * 1.0], rtol=1e-12)
+    assert float(jnp.dot(-d, n)) < 0.0 < float(jnp.dot(-d, -g))  # lowers both
+    d, _ = hj.projected_direction(g, n, jnp.asarray(97.0), w, restore=0.5)  # outside the margin
+    np.testing.assert_allclose(d, g)
 
 
 def test_clip_rows_bounds_an_exploding_case_and_keeps_the_rest():

@@ -144,20 +144,22 @@ def stages(n: int):
 
     # The Monte Carlo metrics (`case_metrics`): the accumulator update of every step (from
     # the step's `StepSummary`), and the ground truth of a logged step (its `Signals`, with
-    # y^(k) by nested jvp, from the step's record, then `update_full`), which the study does
+    # y^(k) by nested jvp, from the step's record, then `update_logged`), which the study does
     # once every `metrics.every` steps. Both from the first step of the full loop below.
     _, summary0, record0 = jax.vmap(lambda cs, ci: sim._step(loop, cs, config, ci, 0, process))(
         full_cases, carry0
     )
-    acc0 = jax.vmap(lambda _: hj.MetricsAccumulator.zeros())(jnp.arange(n))
     settle, band = 1.0, 0.05
+    metric = hj.monte_carlo_metrics(settle, band)
+    acc0 = jax.vmap(lambda _: metric.init())(jnp.arange(n))
 
     def metrics_update(i, c):
         t = jnp.asarray(i, jnp.float64) * dt
 
         def one(a, s):
-            s = eqx.tree_at(lambda s_: s_.tracking_error, s, s.tracking_error + small * a.sum_e2)
-            return a.update(s, t, jnp.asarray(True), settle, band, full=False)
+            e = s.tracking_error + small * a[0]["sum_e2"]  # `TrackingError`'s sums
+            s = eqx.tree_at(lambda s_: s_.tracking_error, s, e)
+            return metric.update(a, s, t, jnp.asarray(True))
 
         return jax.vmap(one)(c, summary0)
 
@@ -165,9 +167,9 @@ def stages(n: int):
         t = jnp.asarray(i, jnp.float64) * dt
 
         def one(a, cs, r):
-            r = eqx.tree_at(lambda r_: r_.x, r, r.x.at[0].add(small * a.sum_dist2[0]))
+            r = eqx.tree_at(lambda r_: r_.x, r, r.x.at[0].add(small * a[2]["sum_dist2"][0]))
             signals = sim._signals(loop, cs, config, i, r)
-            return a.update_full(signals, t, jnp.asarray(True), settle)
+            return metric.update_logged(a, signals, t, jnp.asarray(True))
 
         return jax.vmap(one)(c, full_cases, record0)
 

@@ -109,13 +109,14 @@ class LoopDesign:
         import hosmjax as hj
 
         if not (isinstance(loop.observer, hj.HOSMObserver)
-                and isinstance(loop.inner_state, hj.ReconstructedState)):  # fmt: skip
+                and isinstance(loop.controller, hj.FeedbackLinearization)
+                and isinstance(loop.controller.state, hj.ReconstructedState)):  # fmt: skip
             raise ValueError("only the observer source with the reconstructed state is here")
         obs = loop.observer
         if obs.discretization != "euler" or obs.smoothing != 0.0:
             raise ValueError("only the exact observer with explicit Euler is implemented")
         rows, tf = np.asarray(obs.position_gains), np.asarray(obs.filter_time_constant)
-        lam = np.atleast_2d(np.asarray(loop.controller.position))
+        lam = np.atleast_2d(np.asarray(loop.controller.gains.position))
         if np.any(rows != rows[:1]) or np.any(tf != tf[:1]) or np.any(lam != lam[:1]):
             raise ValueError("only gains shared by the three position axes are implemented")
         if not isinstance(loop.reference, hj.SmoothReference):
@@ -128,13 +129,13 @@ class LoopDesign:
         return cls(
             m=float(nom.m), Ix=float(nom.Ix), Iy=float(nom.Iy), Iz=float(nom.Iz),
             d=float(nom.d),
-            position_gains=vec(lam[0]), yaw_gains=vec(loop.controller.yaw),
+            position_gains=vec(lam[0]), yaw_gains=vec(loop.controller.gains.yaw),
             gamma=vec(obs.gamma), alpha=vec(obs.alpha), lipschitz=vec(obs.lipschitz),
             filter_time_constant=float(tf[0]),
             ref_offset=vec(ref.offset), ref_amplitude=vec(ref.amplitude),
             ref_frequency=vec(ref.frequency), ref_phase=vec(ref.phase),
             ref_climb=vec(ref.climb), ref_climb_time=float(ref.climb_time),
-            compensate_disturbance=bool(loop.compensate_disturbance),
+            compensate_disturbance=bool(loop.controller.compensate_disturbance),
         )  # fmt: skip
 
     def observer_coefficients(self) -> tuple[np.ndarray, np.ndarray]:

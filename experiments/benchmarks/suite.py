@@ -250,6 +250,7 @@ def bench_tuning(n_cases, duration, repeats, modes=("reverse", "forward")):
     opts, study = hj.parse_tuning((HERE.parents[1] / "sweeps" / "tuning.toml").read_text())
     study = dataclasses.replace(study, cases=max(study.cases, -(-n_cases // study.n_points)))
     base, cases, config = hj.study_batch(study, hj.split_indices(study, n_cases))
+    cases = hj.shard_cases(cases)  # over every device, as the tuner lays out its batches
     config = hj.SimulationConfig(dt=config.dt, duration=duration, log_every=1)
     weights = hj.ObjectiveWeights(settle=min(opts["settle"], duration / 2),
                                   chattering_limit=900.0, chattering_penalty=1.0)  # fmt: skip
