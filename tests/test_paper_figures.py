@@ -127,8 +127,8 @@ def test_quick_figures_with_tuned_gains(tmp_path):
             np.testing.assert_allclose(obs["position_gains"], [gamma[:3] + alpha[:1]] * 3,
                                        rtol=1e-12)  # fmt: skip
             np.testing.assert_allclose(obs["yaw_gains"], [gamma[3], alpha[1]], rtol=1e-12)
-        np.testing.assert_allclose(loop["controller"]["position"], record["lambda_position"],
-                                   rtol=1e-12)  # fmt: skip
+        np.testing.assert_allclose(loop["controller"]["gains"]["position"],
+                                   record["lambda_position"], rtol=1e-12)  # fmt: skip
     assert all((out / f"{n}.png").is_file() for n in FIGURES)
     text = (out / "claims.md").read_text()
     assert "Tuned gains, not the paper's" in text and str(path) in text
