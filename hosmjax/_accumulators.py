@@ -296,7 +296,25 @@ class PeakPositionError(AbstractMetric):
         return {"tracking_peak_norm": state}
 
 
-class StateEstimationError(AbstractMetric):
+class _AbstractHorizonMean(AbstractMetric):
+    r"""$\frac1n \sum_k \|s_k\|^2$ over the counted steps of the $n$ of the horizon, $s_k$ a
+    signal of the step's `StepSummary` (`_signal`); its one value is named by `dims`."""
+
+    @abc.abstractmethod
+    def _signal(self, summary) -> Array: ...
+
+    def init(self):
+        return _zeros()
+
+    def update(self, state, summary, t, alive):
+        return state + jnp.where(alive, jnp.sum(self._signal(summary) ** 2), 0.0)
+
+    def finalize(self, state, status, fail_time, config):
+        (name,) = self.dims
+        return {name: state / config.n_steps}
+
+
+class StateEstimationError(_AbstractHorizonMean):
     r"""`estimation_mse` $= \frac1n \sum_k \|\hat p_k - p_k\|^2 + \|\hat{\dot p}_k - \dot
     p_k\|^2$ over the counted steps of the $n$ of the horizon: the derivative source's
     position and velocity against the true state at every step (no ground-truth
@@ -305,31 +323,19 @@ class StateEstimationError(AbstractMetric):
     dims: ClassVar = {"estimation_mse": ()}
     units: ClassVar = {"estimation_mse": "m^2 + (m/s)^2"}
 
-    def init(self):
-        return _zeros()
-
-    def update(self, state, summary, t, alive):
-        return state + jnp.where(alive, jnp.sum(summary.estimation_error**2), 0.0)
-
-    def finalize(self, state, status, fail_time, config):
-        return {"estimation_mse": state / config.n_steps}
+    def _signal(self, summary):
+        return summary.estimation_error
 
 
-class ControlEffort(AbstractMetric):
+class ControlEffort(_AbstractHorizonMean):
     r"""`mean_effort` $= \frac1n \sum_k \|\bar u_k\|^2$ over the counted steps of the $n$ of
     the horizon."""
 
     dims: ClassVar = {"mean_effort": ()}
     units: ClassVar = {"mean_effort": "(input units)^2"}
 
-    def init(self):
-        return _zeros()
-
-    def update(self, state, summary, t, alive):
-        return state + jnp.where(alive, jnp.sum(summary.inputs**2), 0.0)
-
-    def finalize(self, state, status, fail_time, config):
-        return {"mean_effort": state / config.n_steps}
+    def _signal(self, summary):
+        return summary.inputs
 
 
 def monte_carlo_metrics(settle_time: float, band: float) -> MetricChain:

@@ -14,6 +14,24 @@ CFG = hj.SimulationConfig(dt=2e-3, duration=1.0, log_every=1)
 SETTLE = 0.3
 
 
+def _run(metric, loop, case, after=False):
+    """`metric` folded over every step of `case` in a scan of the loop (not jitted): its
+    final state and values. A step counts while the case was running before it, or, with
+    `after`, while it still runs after it (the Monte Carlo and the tuning reading)."""
+    process = hj.wind_process(case, CFG)
+
+    def step(c, k):
+        carry, acc = c
+        alive = carry.status == hj.STATUS_OK
+        carry, s = hj.control_step(loop, case, CFG, carry, k, False, process)
+        t = jnp.asarray(k, jnp.float64) * CFG.dt
+        return (carry, metric.update(acc, s, t, s.status == hj.STATUS_OK if after else alive)), None
+
+    c0 = (hj.initial_state(loop, case, process), metric.init())
+    (final, acc), _ = jax.lax.scan(step, c0, jnp.arange(CFG.n_steps))
+    return acc, metric.finalize(acc, final.status, final.fail_time, CFG)
+
+
 @pytest.fixture(scope="module")
 def trajectory():
     """Scenario (c) of the paper for 1 s, every step logged (numpy arrays)."""
@@ -53,21 +71,8 @@ def test_monte_carlo_and_tuning_share_their_accumulators(trajectory):
     loop, case, _ = trajectory
     mc = hj.monte_carlo_metrics(SETTLE, 0.05)
     tune = hj.tuning_metrics(SETTLE)
-    process = hj.wind_process(case, CFG)
-
-    def run(metric, after):
-        def step(c, k):
-            carry, acc = c
-            alive = carry.status == hj.STATUS_OK
-            carry, s = hj.control_step(loop, case, CFG, carry, k, False, process)
-            t = jnp.asarray(k, jnp.float64) * CFG.dt
-            return (carry, metric.update(acc, s, t, s.status == 0 if after else alive)), None
-
-        c0 = (hj.initial_state(loop, case, process), metric.init())
-        (final, acc), _ = jax.lax.scan(step, c0, jnp.arange(CFG.n_steps))
-        return acc, metric.finalize(acc, final.status, final.fail_time, CFG)
-
-    (acc_mc, v_mc), (acc_t, v_t) = jax.jit(lambda: (run(mc, False), run(tune, True)))()
+    (acc_mc, v_mc), (acc_t, v_t) = jax.jit(
+        lambda: (_run(mc, loop, case), _run(tune, loop, case, after=True)))()  # fmt: skip
     np.testing.assert_array_equal(acc_mc[0]["sum_e2"], acc_t[0]["sum_e2"])  # TrackingError
     np.testing.assert_array_equal(v_mc["rotor_force_tv"], v_t["rotor_force_tv"])
     np.testing.assert_array_equal(v_mc["tracking_rms_position"], v_t["tracking_rms_position"])
@@ -103,20 +108,7 @@ def test_a_chain_with_a_metric_of_ones_own(trajectory):
     assert chain.value_dims == {"tracking_rms": ("output",), "tracking_peak": ("output",),
                                 "tracking_rms_position": (), "yaw_peak": ()}  # fmt: skip
     assert chain.value_units["yaw_peak"] == "rad"
-    process = hj.wind_process(case, CFG)
-
-    def run():
-        def step(c, k):
-            carry, acc = c
-            alive = carry.status == hj.STATUS_OK
-            carry, s = hj.control_step(loop, case, CFG, carry, k, False, process)
-            return (carry, chain.update(acc, s, jnp.asarray(k, jnp.float64) * CFG.dt, alive)), None
-
-        c0 = (hj.initial_state(loop, case, process), chain.init())
-        (final, acc), _ = jax.lax.scan(step, c0, jnp.arange(CFG.n_steps))
-        return chain.finalize(acc, final.status, final.fail_time, CFG)
-
-    v = jax.jit(run)()
+    _, v = jax.jit(lambda: _run(chain, loop, case))()
     win = np.arange(CFG.n_steps) * CFG.dt >= SETTLE
     np.testing.assert_allclose(v["yaw_peak"], np.abs(tr.tracking_error[win, 3]).max(), rtol=1e-14)
     rms = np.sqrt(np.mean(tr.tracking_error[win] ** 2, axis=0))
