@@ -33,10 +33,6 @@ _EXPORTS = {
         "TrackingError",
         "monte_carlo_metrics",
     ),
-    "._compile": (
-        "COMPILER_OPTIONS",
-        "backend_compiler_options",
-    ),
     "._compare": (
         "compare_report",
         "comparison_rows",
@@ -44,20 +40,22 @@ _EXPORTS = {
         "parse_compare",
         "run_compare",
     ),
+    "._compile": (
+        "COMPILER_OPTIONS",
+        "backend_compiler_options",
+    ),
     "._controller": (
         "AbstractController",
         "ControlAction",
-        "FeedbackLinearization",
         "ControllerGains",
+        "FeedbackLinearization",
         "hurwitz_coefficients",
         "inner_loop",
         "outer_loop",
-        "poly_from_poles",
         "routh_parameters",
         "solve_decoupling",
     ),
     "._dataset": (
-        "describe",
         "read_dataset",
         "trajectory_dataset",
         "write_dataset",
@@ -75,8 +73,6 @@ _EXPORTS = {
         "StepDisturbance",
         "SumDisturbance",
         "SwitchedSinusoid",
-        "paper_force_disturbance",
-        "paper_moment_disturbance",
     ),
     "._gains": (
         "TunableGains",
@@ -101,10 +97,14 @@ _EXPORTS = {
         "quadrotor_lie_derivatives",
         "relative_degree",
     ),
+    "._linear_observers": (
+        "ExtendedStateObserver",
+        "HighGainObserver",
+        "LinearObserverState",
+    ),
     "._metrics": (
         "decimated_steps",
         "summary_table",
-        "wilson_interval",
     ),
     "._model": (
         "DISTURBANCE_NAMES",
@@ -127,20 +127,24 @@ _EXPORTS = {
     "._montecarlo": (
         "build_case",
         "case_metrics",
-        "merge_chunks",
+        "local_device_count",
         "read_results",
         "read_traces",
         "report",
         "run_cases",
         "run_study",
-        "local_device_count",
         "sample_inputs",
-        "start_distributed",
         "study_size",
     ),
     "._observer": (
         "HOSMObserver",
         "ObserverState",
+    ),
+    "._plant": (
+        "AbstractPlant",
+        "PlantArgs",
+        "Quadrotor",
+        "plant_step",
     ),
     "._plots": (
         "plot_overview",
@@ -156,31 +160,14 @@ _EXPORTS = {
         "AbstractReference",
         "ConstantReference",
         "SmoothReference",
-        "time_derivatives",
-    ),
-    "._sources": (
-        "AbstractDerivativeSource",
-        "FiniteDifferences",
-        "TrueDerivatives",
-    ),
-    "._linear_observers": (
-        "ExtendedStateObserver",
-        "HighGainObserver",
-        "LinearObserverState",
-    ),
-    "._solvers": (
-        "AbstractUnrolledERK",
-        "RK4",
-        "UnrolledRK4",
     ),
     "._scenarios": (
-        "INNER_STATES",
-        "inner_state",
-        "SCENARIO_TITLES",
         "DERIVATIVE_SOURCES",
-        "derivative_source",
+        "INNER_STATES",
         "PAPER_DEFAULTS",
         "SCENARIOS",
+        "derivative_source",
+        "inner_state",
         "paper_case",
         "paper_config",
         "paper_loop",
@@ -189,30 +176,33 @@ _EXPORTS = {
         "stack_cases",
     ),
     "._simulation": (
-        "STATUS_DIVERGED",
-        "STATUS_NAMES",
-        "STATUS_NAN",
-        "STATUS_OK",
-        "STATUS_SINGULAR",
-        "STATUS_TILT",
         "Case",
         "ClosedLoop",
         "LoopState",
-        "PlantArgs",
         "Signals",
         "SimulationConfig",
-        "Status",
         "SimulationResult",
         "StepSummary",
         "control_step",
         "initial_state",
-        "plant_dynamics",
-        "plant_step",
         "simulate",
         "simulate_batch",
         "trajectory_nbytes",
-        "true_output_derivatives",
         "wind_process",
+    ),
+    "._solvers": (
+        "RK4",
+        "AbstractUnrolledERK",
+        "UnrolledRK4",
+    ),
+    "._sources": (
+        "AbstractDerivativeSource",
+        "FiniteDifferences",
+        "TrueDerivatives",
+    ),
+    "._status": (
+        "STATUS_NAMES",
+        "Status",
     ),
     "._study": (
         "QUANTITIES",
@@ -229,14 +219,10 @@ _EXPORTS = {
         "aggregate",
         "aggregate_weights",
         "batch_metrics",
-        "batch_objective",
         "blend",
         "clip_rows",
-        "constraint_penalty",
         "estimate_gradient",
-        "held_out_table",
         "parse_tuning",
-        "plot_convergence",
         "prepare_tuning_output",
         "projected_direction",
         "run_front",
@@ -296,7 +282,10 @@ if TYPE_CHECKING:
         parse_compare,
         run_compare,
     )
-    from ._compile import COMPILER_OPTIONS, backend_compiler_options
+    from ._compile import (
+        COMPILER_OPTIONS,
+        backend_compiler_options,
+    )
     from ._controller import (
         AbstractController,
         ControlAction,
@@ -305,12 +294,19 @@ if TYPE_CHECKING:
         hurwitz_coefficients,
         inner_loop,
         outer_loop,
-        poly_from_poles,
         routh_parameters,
         solve_decoupling,
     )
-    from ._dataset import describe, read_dataset, trajectory_dataset, write_dataset
-    from ._differentiator import LevantDifferentiator, differentiate, standard_gains
+    from ._dataset import (
+        read_dataset,
+        trajectory_dataset,
+        write_dataset,
+    )
+    from ._differentiator import (
+        LevantDifferentiator,
+        differentiate,
+        standard_gains,
+    )
     from ._disturbances import (
         AbstractDisturbance,
         AerodynamicDrag,
@@ -319,8 +315,6 @@ if TYPE_CHECKING:
         StepDisturbance,
         SumDisturbance,
         SwitchedSinusoid,
-        paper_force_disturbance,
-        paper_moment_disturbance,
     )
     from ._gains import (
         TunableGains,
@@ -345,8 +339,15 @@ if TYPE_CHECKING:
         quadrotor_lie_derivatives,
         relative_degree,
     )
-    from ._linear_observers import ExtendedStateObserver, HighGainObserver, LinearObserverState
-    from ._metrics import decimated_steps, summary_table, wilson_interval
+    from ._linear_observers import (
+        ExtendedStateObserver,
+        HighGainObserver,
+        LinearObserverState,
+    )
+    from ._metrics import (
+        decimated_steps,
+        summary_table,
+    )
     from ._model import (
         DISTURBANCE_NAMES,
         INPUT_NAMES,
@@ -369,30 +370,43 @@ if TYPE_CHECKING:
         build_case,
         case_metrics,
         local_device_count,
-        merge_chunks,
         read_results,
         read_traces,
         report,
         run_cases,
         run_study,
         sample_inputs,
-        start_distributed,
         study_size,
     )
-    from ._observer import HOSMObserver, ObserverState
-    from ._plots import plot_overview, save_figure
+    from ._observer import (
+        HOSMObserver,
+        ObserverState,
+    )
+    from ._plant import (
+        AbstractPlant,
+        PlantArgs,
+        Quadrotor,
+        plant_step,
+    )
+    from ._plots import (
+        plot_overview,
+        save_figure,
+    )
     from ._reconstruction import (
         AbstractInnerState,
         ReconstructedState,
         TrueState,
         reconstruct_state,
     )
-    from ._references import AbstractReference, ConstantReference, SmoothReference, time_derivatives
+    from ._references import (
+        AbstractReference,
+        ConstantReference,
+        SmoothReference,
+    )
     from ._scenarios import (
         DERIVATIVE_SOURCES,
         INNER_STATES,
         PAPER_DEFAULTS,
-        SCENARIO_TITLES,
         SCENARIOS,
         derivative_source,
         inner_state,
@@ -404,34 +418,40 @@ if TYPE_CHECKING:
         stack_cases,
     )
     from ._simulation import (
-        STATUS_DIVERGED,
-        STATUS_NAMES,
-        STATUS_NAN,
-        STATUS_OK,
-        STATUS_SINGULAR,
-        STATUS_TILT,
         Case,
         ClosedLoop,
         LoopState,
-        PlantArgs,
         Signals,
         SimulationConfig,
         SimulationResult,
-        Status,
         StepSummary,
         control_step,
         initial_state,
-        plant_dynamics,
-        plant_step,
         simulate,
         simulate_batch,
         trajectory_nbytes,
-        true_output_derivatives,
         wind_process,
     )
-    from ._solvers import RK4, AbstractUnrolledERK, UnrolledRK4
-    from ._sources import AbstractDerivativeSource, FiniteDifferences, TrueDerivatives
-    from ._study import QUANTITIES, Study, load_study, parse_study
+    from ._solvers import (
+        RK4,
+        AbstractUnrolledERK,
+        UnrolledRK4,
+    )
+    from ._sources import (
+        AbstractDerivativeSource,
+        FiniteDifferences,
+        TrueDerivatives,
+    )
+    from ._status import (
+        STATUS_NAMES,
+        Status,
+    )
+    from ._study import (
+        QUANTITIES,
+        Study,
+        load_study,
+        parse_study,
+    )
     from ._tuning import (
         ESTIMATORS,
         CaseMetrics,
@@ -441,14 +461,10 @@ if TYPE_CHECKING:
         aggregate,
         aggregate_weights,
         batch_metrics,
-        batch_objective,
         blend,
         clip_rows,
-        constraint_penalty,
         estimate_gradient,
-        held_out_table,
         parse_tuning,
-        plot_convergence,
         prepare_tuning_output,
         projected_direction,
         run_front,
@@ -464,7 +480,11 @@ if TYPE_CHECKING:
         tuning_problem,
         zeroth_order_samples,
     )
-    from ._turbulence import DiscreteDryden, DrydenTurbulence, dryden_sample
+    from ._turbulence import (
+        DiscreteDryden,
+        DrydenTurbulence,
+        dryden_sample,
+    )
 
 from ._version import __version__ as __version__  # noqa: E402  (no JAX: it stays light)
 
@@ -474,6 +494,7 @@ __all__ = [
     "AbstractDisturbance",
     "AbstractInnerState",
     "AbstractMetric",
+    "AbstractPlant",
     "AbstractReference",
     "AbstractUnrolledERK",
     "AerodynamicDrag",
@@ -513,6 +534,7 @@ __all__ = [
     "PeakTilt",
     "PlantArgs",
     "QUANTITIES",
+    "Quadrotor",
     "QuadrotorParams",
     "RELATIVE_DEGREE",
     "RK4",
@@ -520,15 +542,9 @@ __all__ = [
     "RotorForceRange",
     "RotorForceVariation",
     "SCENARIOS",
-    "SCENARIO_TITLES",
     "STATE_NAMES",
     "STATE_UNITS",
-    "STATUS_DIVERGED",
     "STATUS_NAMES",
-    "STATUS_NAN",
-    "STATUS_OK",
-    "STATUS_SINGULAR",
-    "STATUS_TILT",
     "Settling",
     "Signals",
     "SimulationConfig",
@@ -552,20 +568,17 @@ __all__ = [
     "aggregate_weights",
     "backend_compiler_options",
     "batch_metrics",
-    "batch_objective",
     "blend",
     "build_case",
     "case_metrics",
     "clip_rows",
     "compare_report",
     "comparison_rows",
-    "constraint_penalty",
     "control_step",
     "controls_from_rotor_forces",
     "decimated_steps",
     "decoupling_terms",
     "derivative_source",
-    "describe",
     "describe_gains",
     "differentiate",
     "drift",
@@ -575,7 +588,6 @@ __all__ = [
     "euler_rate_matrix_inverse",
     "flow_derivatives",
     "gains_record",
-    "held_out_table",
     "hover_state",
     "hurwitz_coefficients",
     "initial_state",
@@ -590,24 +602,18 @@ __all__ = [
     "local_device_count",
     "loop_from_gains",
     "loop_gains",
-    "merge_chunks",
     "monte_carlo_metrics",
     "outer_loop",
     "output",
     "paper_case",
     "paper_config",
-    "paper_force_disturbance",
     "paper_loop",
-    "paper_moment_disturbance",
     "parse_compare",
     "parse_study",
     "parse_tuning",
-    "plant_dynamics",
     "plant_step",
-    "plot_convergence",
     "plot_overview",
     "poles_to_gains",
-    "poly_from_poles",
     "prepare_tuning_output",
     "projected_direction",
     "quadrotor_lie_derivatives",
@@ -641,21 +647,17 @@ __all__ = [
     "split_indices",
     "stack_cases",
     "standard_gains",
-    "start_distributed",
     "study_batch",
     "study_size",
     "summary_table",
-    "time_derivatives",
     "trajectory_dataset",
     "trajectory_nbytes",
-    "true_output_derivatives",
     "tune_cma",
     "tune_gradient",
     "tune_mask",
     "tune_random",
     "tuning_metrics",
     "tuning_problem",
-    "wilson_interval",
     "wind_process",
     "write_dataset",
     "zeroth_order_samples",

@@ -13,7 +13,8 @@ import numpy as np
 import xarray as xr
 
 from ._model import INPUT_NAMES, INPUT_UNITS, OUTPUT_NAMES, STATE_NAMES, STATE_UNITS
-from ._simulation import STATUS_NAMES, SimulationResult
+from ._simulation import SimulationResult
+from ._status import STATUS_NAMES
 from ._version import __version__
 
 ROTOR_NAMES = ("F1", "F2", "F3", "F4")

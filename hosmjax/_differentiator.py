@@ -113,6 +113,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from ._fastmath import cbrt
+from ._validation import check_choice, check_range
 
 __all__ = ["LevantDifferentiator", "differentiate", "standard_gains"]
 
@@ -145,9 +146,9 @@ def _check_dt(dt) -> None:
     d = _concrete(dt)
     if d is None:
         return
-    ok = d.shape == () and np.issubdtype(d.dtype, np.number) and not np.iscomplexobj(d)
-    if not (ok and np.isfinite(d) and d > 0):
-        raise ValueError(f"dt: must be a finite real scalar > 0, got {dt!r}.")
+    if d.shape != () or not np.issubdtype(d.dtype, np.number) or np.iscomplexobj(d):
+        raise ValueError(f"dt must be a real scalar in (0.0, inf); got {dt!r}")
+    check_range("dt", d, low=0.0)
 
 
 def standard_gains(order: int) -> tuple[float, ...]:
@@ -168,10 +169,10 @@ def standard_gains(order: int) -> tuple[float, ...]:
 
 def _check_order(order) -> int:
     if isinstance(order, bool) or not isinstance(order, int | np.integer):
-        raise ValueError(f"order: must be a Python int >= 1 (static), got {order!r}.")
+        raise ValueError(f"order must be a Python int >= 1 (static); got {order!r}")
     order = int(order)
     if order < 1:
-        raise ValueError(f"order: must be an integer >= 1, got {order}.")
+        raise ValueError(f"order must be an integer >= 1; got {order}")
     return order
 
 
@@ -259,19 +260,14 @@ class LevantDifferentiator(eqx.Module):
         smoothing: float = 0.0,
         smoothing_mode: str = "relative",
     ):
-        if not (isinstance(smoothing, int | float) and np.isfinite(smoothing) and smoothing >= 0):
-            raise ValueError(f"smoothing: must be a Python float >= 0, got {smoothing!r}.")
-        if smoothing_mode not in SMOOTHING_MODES:
-            raise ValueError(
-                f"smoothing_mode: must be one of {SMOOTHING_MODES}, got {smoothing_mode!r}."
-            )
+        if isinstance(smoothing, bool) or not isinstance(smoothing, int | float):
+            raise ValueError(f"smoothing must be a Python float in [0.0, inf); got {smoothing!r}")
+        check_range("smoothing", smoothing, low=0.0, low_inclusive=True)
+        check_choice("smoothing_mode", smoothing_mode, SMOOTHING_MODES)
         self.smoothing = float(smoothing)
         self.smoothing_mode = smoothing_mode
         order = _check_order(order)
-        if discretization not in _DISCRETIZATIONS:
-            raise ValueError(
-                f"discretization: must be one of {_DISCRETIZATIONS}, got {discretization!r}."
-            )
+        check_choice("discretization", discretization, _DISCRETIZATIONS)
         if gains is None:
             gains = standard_gains(order)
         gains = jnp.asarray(gains)
@@ -279,20 +275,16 @@ class LevantDifferentiator(eqx.Module):
             gains = gains.astype(float)
         if gains.shape != (order + 1,):
             raise ValueError(
-                f"gains: must have shape (order + 1,) = ({order + 1},) "
-                f"(lambda_0..lambda_n), got shape {gains.shape}."
+                f"gains must have shape (order + 1,) = ({order + 1},) "
+                f"(lambda_0..lambda_n); got shape {gains.shape}"
             )
-        g = _concrete(gains)
-        if g is not None and not (np.all(np.isfinite(g)) and np.all(g > 0)):
-            raise ValueError(f"gains: all entries must be finite and > 0, got {g}.")
+        check_range("gains", gains, low=0.0)
         lipschitz = jnp.asarray(lipschitz)
         if not jnp.issubdtype(lipschitz.dtype, jnp.floating):
             lipschitz = lipschitz.astype(float)
         if lipschitz.shape != ():
-            raise ValueError(f"lipschitz: must be a scalar > 0, got shape {lipschitz.shape}.")
-        lc = _concrete(lipschitz)
-        if lc is not None and not (np.isfinite(lc) and lc > 0):
-            raise ValueError(f"lipschitz: must be finite and > 0, got {lc}.")
+            raise ValueError(f"lipschitz must be a scalar > 0; got shape {lipschitz.shape}")
+        check_range("lipschitz", lipschitz, low=0.0)
         self.gains = gains
         self.lipschitz = lipschitz.astype(gains.dtype)
         self.order = order
@@ -353,13 +345,13 @@ class LevantDifferentiator(eqx.Module):
         z = jnp.asarray(z)
         if z.shape != (self.order + 1,):
             raise ValueError(
-                f"z: must have shape (order + 1,) = ({self.order + 1},), got {z.shape}."
+                f"z must have shape (order + 1,) = ({self.order + 1},); got shape {z.shape}"
             )
         if not jnp.issubdtype(z.dtype, jnp.floating):
             z = z.astype(self.gains.dtype)
         sample = jnp.asarray(sample, dtype=z.dtype)
         if sample.shape != ():
-            raise ValueError(f"sample: must be a scalar, got shape {sample.shape}.")
+            raise ValueError(f"sample must be a scalar; got shape {sample.shape}")
         return z, sample
 
     # ------------------------------------------------------------------ public API
@@ -430,21 +422,21 @@ def differentiate(
     order = diff.order
     samples = jnp.asarray(samples)
     if samples.ndim != 1 or samples.shape[0] < 1:
-        raise ValueError(f"samples: must be 1-D with length >= 1, got shape {samples.shape}.")
+        raise ValueError(f"samples must be 1-D with length >= 1; got shape {samples.shape}")
     if not jnp.issubdtype(samples.dtype, jnp.floating):
         samples = samples.astype(diff.gains.dtype)
     dtype = samples.dtype
     _check_dt(dt)
     dt = jnp.asarray(dt, dtype=dtype)
     if dt.shape != ():
-        raise ValueError(f"dt: must be a scalar > 0, got shape {dt.shape}.")
+        raise ValueError(f"dt must be a scalar > 0; got shape {dt.shape}")
     if initial is None:
         z0 = jnp.zeros((order + 1,), dtype=dtype).at[0].set(samples[0])
     else:
         z0 = jnp.asarray(initial, dtype=dtype)
         if z0.shape != (order + 1,):
             raise ValueError(
-                f"initial: must have shape (order + 1,) = ({order + 1},), got {z0.shape}."
+                f"initial must have shape (order + 1,) = ({order + 1},); got shape {z0.shape}"
             )
     coeffs = diff._coefficients().astype(dtype)
     flow = _flow_coefficients(order, dt, discretization, dtype)
@@ -460,7 +452,7 @@ def differentiate(
         u = jnp.asarray(known_input, dtype=dtype)
         if u.shape != samples.shape:
             raise ValueError(
-                f"known_input: must have the shape of samples {samples.shape}, got {u.shape}."
+                f"known_input must have the shape of samples {samples.shape}; got shape {u.shape}"
             )
 
         def body(z, su):

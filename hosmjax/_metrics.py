@@ -43,7 +43,7 @@ from ._accumulators import monte_carlo_metrics
 from ._gains import describe_gains
 from ._model import OUTPUT_NAMES
 from ._plots import colormap, new_figure
-from ._simulation import STATUS_NAMES
+from ._status import STATUS_NAMES
 from ._turbulence import KNOT, W20_KNOTS
 
 

@@ -52,6 +52,7 @@ compiles with different fusions.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 import os
@@ -99,12 +100,11 @@ from ._metrics import (
 )
 from ._model import DISTURBANCE_NAMES, OUTPUT_NAMES, QuadrotorParams, hover_state
 from ._observer import HOSMObserver
+from ._plant import Quadrotor
 from ._plots import save_figure
 from ._references import SmoothReference
 from ._scenarios import derivative_source, inner_state
 from ._simulation import (
-    STATUS_NAMES,
-    STATUS_OK,
     Case,
     ClosedLoop,
     SimulationConfig,
@@ -114,6 +114,7 @@ from ._simulation import (
     initial_state,
     wind_process,
 )
+from ._status import STATUS_NAMES, Status
 from ._study import (
     BY_NAME,
     QUANTITY_INDEX,
@@ -231,7 +232,6 @@ def build_case(
             high_gain_epsilon=s["loop.high_gain_epsilon"], eso_bandwidth=s["loop.eso_bandwidth"],
         ),  # fmt: skip
         reference=SmoothReference(),
-        tilt_limit=s["loop.tilt_limit"],
         divergence_bound=s["loop.divergence_bound"],
     )
     if gains is not None:
@@ -267,7 +267,7 @@ def build_case(
     pos = jnp.stack([s["initial.x0"], s["initial.y0"], s["initial.z0"]])
     scale = s["initial.estimate_scale"]
     case = Case(
-        params=params,
+        plant=Quadrotor(params=params, tilt_limit=s["loop.tilt_limit"]),
         x0=hover_state(params, position=pos, psi=s["initial.psi"]),
         disturbance=SumDisturbance(tuple(parts)),
         observer_offset=scale * s["initial.observer_offset"],
@@ -310,7 +310,7 @@ def case_metrics(
 
     def step(c, k, k0):
         carry, acc, e_start = c
-        alive = carry.status == STATUS_OK
+        alive = carry.status == Status.OK
         t = jnp.asarray(k, jnp.float64) * config.dt
         carry, summary, record = _step(loop, case, config, carry, k, process)
         acc = metric.update(acc, summary, t, alive)
@@ -364,10 +364,10 @@ def case_gains(inputs: dict, gains=None) -> dict[str, np.ndarray]:
 
 
 @functools.lru_cache(maxsize=32)
-def _runner(terms: tuple, statics_items: tuple, n_devices: int, design=None):
+def _runner(terms: tuple, statics_items: tuple, n_devices: int, design=None, plant=None):
     """The jitted batch program of a compiled group; the loop gains are per-case inputs
-    (``gains.*``, `case_gains`), so tuned gains reuse the compiled program. `design`: see
-    `run_cases`."""
+    (``gains.*``, `case_gains`), so tuned gains reuse the compiled program. `design`,
+    `plant`: see `run_cases`."""
     statics = dict(statics_items)
 
     def one(s):
@@ -375,6 +375,8 @@ def _runner(terms: tuple, statics_items: tuple, n_devices: int, design=None):
         loop, case = build_case(terms, statics, s, gains)
         if design is not None:
             loop = design(loop, s)
+        if plant is not None:
+            case = dataclasses.replace(case, plant=plant(case.plant, s))
         return case_metrics(loop, case, statics)
 
     fn = jax.vmap(one)
@@ -393,6 +395,7 @@ def run_cases(
     *,
     gains=None,
     design=None,
+    plant=None,
 ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray], np.ndarray]:
     """Sample and simulate the cases `indices` (one compiled group, at most `chunk_size`,
     padded to it): returns the sampled inputs, the metrics and the tracking-error traces.
@@ -405,7 +408,12 @@ def run_cases(
     arrays, traced: ``inputs["noise.std"]`` etc.), which returns the loop to simulate: the
     study's cases run through a design of one's own (another derivative source, other
     gains), everything else unchanged. It must be a pure function of its arguments, and the
-    same function object between calls (it is part of the compiled program's key)."""
+    same function object between calls (it is part of the compiled program's key).
+
+    `plant`: likewise None, or a function `plant(quadrotor, inputs) -> AbstractPlant` of the
+    case's `Quadrotor` (its sampled true parameters and tilt limit) and its sampled inputs,
+    which returns the true plant to simulate (a plant of one's own with the quadrotor's
+    state, started from the study's initial state)."""
     idx = np.asarray(indices, dtype=np.int64)
     groups = idx // study.cases_per_group
     if np.unique(groups).size != 1:
@@ -422,7 +430,7 @@ def run_cases(
         if k != "grid_point"
     }
     items = tuple(sorted((k, static_value(v)) for k, v in statics.items()))
-    metrics, trace = _runner(study.terms, items, n_devices, design)(
+    metrics, trace = _runner(study.terms, items, n_devices, design, plant)(
         {k: jnp.asarray(v) for k, v in feed.items()}
     )
     metrics = {k: np.asarray(v)[: idx.size] for k, v in metrics.items()}
@@ -706,6 +714,7 @@ def run_study(
     gains=None,
     time_limit_s: float | None = None,
     design=None,
+    plant=None,
 ) -> xr.Dataset | None:
     """Run (or resume) a study into the directory `out`; returns the merged dataset (on
     process 0; None on the other processes of a multi-host run).
@@ -725,8 +734,9 @@ def run_study(
     and in the dataset's attributes (``gains``, ``gains_source``); resuming a study with
     other gains than it started with raises ValueError.
 
-    `design` (see `run_cases`) runs every case through a design of one's own. The chunk
-    files do not record it: resume a study with the design it started with."""
+    `design` and `plant` (see `run_cases`) run every case through a design or a true plant
+    of one's own. The chunk files do not record them: resume a study with the design and
+    plant it started with."""
     if not isinstance(study, Study):
         study = load_study(study)
     record = gains_record(gains)
@@ -774,7 +784,7 @@ def run_study(
             bar.set_postfix_str("compiling the chunk program")  # a new compiled group
         idx = np.arange(a, b)
         inputs, metrics, trace = run_cases(study, idx, chunk_size, n_devices, gains=record,
-                                           design=design)  # fmt: skip
+                                           design=design, plant=plant)  # fmt: skip
         if a < study.log_cases:
             k = min(b, study.log_cases) - a
             tds = trace_dataset(study, idx[:k], trace[:k], gains=record)

@@ -33,6 +33,7 @@ from ._disturbances import (
 from ._linear_observers import ExtendedStateObserver, HighGainObserver
 from ._model import QuadrotorParams, hover_state
 from ._observer import HOSMObserver
+from ._plant import Quadrotor
 from ._reconstruction import AbstractInnerState, ReconstructedState, TrueState
 from ._references import SmoothReference
 from ._simulation import Case, ClosedLoop, SimulationConfig, simulate_batch
@@ -153,7 +154,7 @@ def paper_case(
         params, position=PAPER_DEFAULTS["initial_position"], psi=PAPER_DEFAULTS["initial_yaw"]
     )
     return Case(
-        params=params,
+        plant=Quadrotor(params=params),
         x0=x0,
         disturbance=scenario_disturbance(name, reading),
         observer_offset=jnp.asarray(PAPER_DEFAULTS["observer_offset"]),

@@ -18,7 +18,6 @@ that step on, so it can never corrupt the other cases of a `vmap`-ed batch.
 
 from __future__ import annotations
 
-import enum
 import math
 
 import diffrax
@@ -30,126 +29,19 @@ from jaxtyping import Array, Float, Int, PyTree
 from ._compile import backend_compiler_options
 from ._controller import AbstractController, FeedbackLinearization, top_derivative
 from ._disturbances import AbstractDisturbance, NoDisturbance
-from ._lie import flow_derivatives
-from ._model import (
-    QuadrotorParams,
-    _quadrotor_rhs_parts,
-    hover_state,
-    output,
-    quadrotor_rhs,
-    rotor_forces,
-)
+from ._model import QuadrotorParams
 from ._observer import HOSMObserver
+from ._plant import AbstractPlant, PlantArgs, Quadrotor, plant_step
 from ._references import AbstractReference, SmoothReference
 from ._solvers import RK4
 from ._sources import AbstractDerivativeSource
+from ._status import Status
 from ._turbulence import DiscreteDryden, DrydenTurbulence
 from ._validation import check_range, require_x64
 
 
-class Status(enum.IntEnum):
-    """A case's status code (`SimulationResult.status`, a dataset's ``status``), like
-    diffrax's `RESULTS`: 0 for a case that ran to the end, else why it was frozen (the
-    inner loop singular, the state non-finite, roll or pitch beyond `tilt_limit`, a
-    position error beyond `divergence_bound`). The values are what datasets store."""
-
-    OK = 0
-    DIVERGED = 1
-    SINGULAR = 2
-    TILT_LIMIT = 3
-    NAN = 4
-
-
-STATUS_OK = Status.OK
-STATUS_DIVERGED = Status.DIVERGED
-STATUS_SINGULAR = Status.SINGULAR
-STATUS_TILT = Status.TILT_LIMIT
-STATUS_NAN = Status.NAN
-STATUS_NAMES = tuple(s.name.lower() for s in Status)
-"""The names of the codes, by value: ("ok", "diverged", "singular", "tilt_limit", "nan")."""
-
-
-
 def _default_solver() -> RK4:
     return RK4(scan_kind="bounded")
-
-
-# --------------------------------------------------------------------------------------
-# Plant
-# --------------------------------------------------------------------------------------
-class PlantArgs(eqx.Module):
-    """The `args` of the plant's vector field: true parameters, disturbance, held wind."""
-
-    params: QuadrotorParams
-    disturbance: AbstractDisturbance
-    wind: Float[Array, "3"]
-
-
-def plant_dynamics(
-    t: Float[Array, ""], x: Float[Array, "14"], u: Float[Array, "4"], args: PlantArgs
-) -> Float[Array, "14"]:
-    r"""The true plant $x' = F(t, x, \bar u)$ with $A = $ `args.disturbance(t, x, args.wind)`:
-    the package's one dynamics signature `f(t, x, u, args)`."""
-    A = args.disturbance(t, x, args.wind)
-    return quadrotor_rhs(x, u, A, args.params)
-
-
-def plant_step(
-    solver: diffrax.AbstractSolver,
-    x: Float[Array, "14"],
-    u: Float[Array, "4"],
-    t0: Float[Array, ""],
-    dt: float,
-    args: PlantArgs,
-    substeps: int = 1,
-) -> Float[Array, "14"]:
-    """Advance the plant over one control period with the input held, in `substeps` fixed
-    steps of `solver` (diffrax's `solver.step`).
-
-    The solver steps the state as a tuple of 14 scalars (a pytree, which diffrax takes as
-    it is) and the vector field is `plant_dynamics` written on that tuple: under `vmap`
-    every component is then a contiguous array over the cases. With the state as one
-    (14,) array, each stage's derivative is a concatenation, which XLA's fused loops
-    evaluate element by element (the case axis strided, the shared sines recomputed per
-    component; the README's performance section has the timings). The values are those of
-    the array form up to rounding."""
-    h = dt / substeps
-    xs = _unstack(x)
-    for i in range(substeps):
-        ta = t0 + i * h
-        tb = ta + h
-        state = solver.init(_TUPLE_TERM, ta, tb, xs, (u, args))
-        xs, _, _, _, _ = solver.step(_TUPLE_TERM, ta, tb, xs, (u, args), state, made_jump=False)
-    return jnp.stack(xs)
-
-
-def _unstack(x):
-    return tuple(x[i] for i in range(x.shape[0]))
-
-
-def _tuple_vector_field(t, xs, args):
-    """`plant_dynamics` on the state as a tuple of scalars (`plant_step`)."""
-    u, plant_args = args
-    A = plant_args.disturbance(t, jnp.stack(xs), plant_args.wind)
-    return _quadrotor_rhs_parts(xs, u, A, plant_args.params)
-
-
-_TUPLE_TERM = diffrax.ODETerm(_tuple_vector_field)
-
-
-def true_output_derivatives(
-    t: Float[Array, ""], x: Float[Array, "14"], u: Float[Array, "4"], args: PlantArgs
-) -> Float[Array, "5 4"]:
-    r"""$y^{(k)}(t)$, $k = 0..4$, of the true disturbed plant at the applied input, by nested
-    `jax.jvp` along the time-augmented field $(1, F(t, x, \bar u))$ (`docs/model.md`, Ground truth).
-
-    Row 4 for yaw is $\psi''''$; the lumped disturbance uses $\psi''$ (row 2)."""
-
-    def field(tx):
-        return jnp.concatenate([jnp.ones(1, tx.dtype), plant_dynamics(tx[0], tx[1:], u, args)])
-
-    tx = jnp.concatenate([jnp.atleast_1d(t), x])
-    return flow_derivatives(field, lambda tx_: tx_[1:5], tx, 4)  # (x0, y0, z0, psi): a slice
 
 
 # --------------------------------------------------------------------------------------
@@ -162,7 +54,7 @@ class ClosedLoop(eqx.Module):
     **Fields**
 
     - `nominal`: the controller's model parameters (the Lie terms and reconstruction use
-      them; the plant's true parameters live in `Case`).
+      them; the true plant is the case's, `Case.plant`).
     - `controller`: the controller (`AbstractController`): the paper's feedback
       linearization (`FeedbackLinearization`, the default: the outer loop's gains $\lambda$,
       the state its inner loop linearizes on, `ReconstructedState()` by (24)-(27) or
@@ -173,8 +65,6 @@ class ClosedLoop(eqx.Module):
       state, idealised), `FiniteDifferences()` (backward differences of the last four
       measurements: the plain baseline against which the observer's chattering is judged),
       or a design of one's own.
-    - `tilt_limit` [rad] in $(0, \pi/2]$: true roll or pitch beyond it fails the case
-      (default 1.4).
     - `divergence_bound` [m] $> 0$: tracking error beyond it fails the case (default 100).
     """
 
@@ -182,7 +72,6 @@ class ClosedLoop(eqx.Module):
     controller: AbstractController = FeedbackLinearization()
     observer: AbstractDerivativeSource = HOSMObserver()
     reference: AbstractReference = SmoothReference()
-    tilt_limit: Float[Array, ""] = eqx.field(default=1.4, converter=jnp.asarray)
     divergence_bound: Float[Array, ""] = eqx.field(default=100.0, converter=jnp.asarray)
 
     def __check_init__(self):
@@ -196,18 +85,16 @@ class ClosedLoop(eqx.Module):
                 "ClosedLoop.controller must be an AbstractController (FeedbackLinearization "
                 f"or one's own); got {type(self.controller)}"
             )
-        check_range(
-            "ClosedLoop.tilt_limit", self.tilt_limit, low=0.0, high=math.pi / 2,
-            high_inclusive=True,
-        )  # fmt: skip
         check_range("ClosedLoop.divergence_bound", self.divergence_bound, low=0.0)
 
 
 class Case(eqx.Module):
     r"""One simulated case: what varies between the cases of a batch.
 
-    - `params`: the true plant's parameters.
-    - `x0`: initial extended state (14,).
+    - `plant`: the true plant (`AbstractPlant`; default `Quadrotor()`, the paper's
+      parameters): its dynamics, outputs and failure checks.
+    - `x0`: initial state (the quadrotor's extended state, (14,)); default the plant's
+      `default_state()`.
     - `disturbance`: aerodynamic disturbance $A(t, x, w)$.
     - `observer_offset`: initial estimation error of the position observers (3, 4), rows
       $x, y, z$, columns position..jerk; `yaw_offset` (2,) likewise for $(\psi, \psi')$.
@@ -221,8 +108,8 @@ class Case(eqx.Module):
     - `key`: PRNG key (`jax.random.PRNGKey`) for the noise and the turbulence.
     """
 
-    params: QuadrotorParams = QuadrotorParams()
-    x0: Float[Array, "14"] = eqx.field(default=None)
+    plant: AbstractPlant = Quadrotor()
+    x0: Float[Array, " n"] = eqx.field(default=None)
     disturbance: AbstractDisturbance = NoDisturbance()
     observer_offset: Float[Array, "3 4"] = eqx.field(
         default=0.0, converter=lambda v: jnp.broadcast_to(jnp.asarray(v, jnp.float64), (3, 4))
@@ -240,16 +127,22 @@ class Case(eqx.Module):
     turbulence: DrydenTurbulence | None = None
 
     def __post_init__(self):
+        if not isinstance(self.plant, AbstractPlant):
+            raise TypeError(
+                f"Case.plant must be an AbstractPlant (Quadrotor or one's own); got "
+                f"{type(self.plant)}"
+            )
         if self.x0 is None:
-            object.__setattr__(self, "x0", hover_state(self.params))
+            object.__setattr__(self, "x0", self.plant.default_state())
         else:
             object.__setattr__(self, "x0", jnp.asarray(self.x0, jnp.float64))
         if self.key is None:
             object.__setattr__(self, "key", jax.random.PRNGKey(0))
 
     def __check_init__(self):
-        if self.x0.shape[-1:] != (14,):
-            raise ValueError(f"Case.x0 must have 14 entries; got shape {self.x0.shape}")
+        n = len(self.plant.state_names)
+        if self.x0.shape[-1:] != (n,):
+            raise ValueError(f"Case.x0 must have {n} entries; got shape {self.x0.shape}")
         if self.noise_std is not None:
             check_range("Case.noise_std", self.noise_std, low=0.0, low_inclusive=True)
 
@@ -391,10 +284,10 @@ def _stream_key(case: Case, stream: int, k):
 
 
 def _measure(case: Case, x, k):
+    y = case.plant.output(x)
     if case.noise_std is None:
-        return output(x)
-    noise = case.noise_std * jax.random.normal(_stream_key(case, 0, k), (4,))
-    return output(x) + noise
+        return y
+    return y + case.noise_std * jax.random.normal(_stream_key(case, 0, k), (4,))
 
 
 def control_step(
@@ -449,35 +342,36 @@ def _step(loop, case, config, carry, k, wind_process):
     else:
         wind = wind_process.output(carry.wind_state)
         wind_state = wind_process.step(carry.wind_state, _stream_key(case, 1, k))
-    args = PlantArgs(params=case.params, disturbance=case.disturbance, wind=wind)
-    x_new = plant_step(config.solver, x, ubar, t, dt, args, config.substeps)
+    plant = case.plant
+    args = PlantArgs(disturbance=case.disturbance, wind=wind)
+    x_new = plant_step(config.solver, plant, x, ubar, t, dt, args, config.substeps)
 
-    e_now = output(x) - yd[0]
-    finite = jnp.all(jnp.isfinite(x_new)) & jnp.all(jnp.isfinite(ubar))
-    tilt = jnp.maximum(jnp.abs(x_new[4]), jnp.abs(x_new[5]))
+    e_now = plant.output(x) - yd[0]
+    plant_status = plant.failure(x_new)
     diverged = jnp.max(jnp.abs(e_now[:3])) > loop.divergence_bound
     new_status = jnp.select(
-        [~finite, ~ok, tilt > loop.tilt_limit, diverged],
-        [STATUS_NAN, STATUS_SINGULAR, STATUS_TILT, STATUS_DIVERGED],
-        STATUS_OK,
-    ).astype(jnp.int32)
-    running = carry.status == STATUS_OK
-    advance = running & (new_status == STATUS_OK)
+        [(plant_status == Status.NAN) | ~jnp.all(jnp.isfinite(ubar)), ~ok,
+         plant_status != Status.OK, diverged],
+        [Status.NAN, Status.SINGULAR, plant_status, Status.DIVERGED],
+        Status.OK,
+    ).astype(jnp.int32)  # fmt: skip
+    running = carry.status == Status.OK
+    advance = running & (new_status == Status.OK)
     next_carry = LoopState(
         x=jnp.where(advance, x_new, x),
         observer=jax.tree_util.tree_map(lambda a, b_: jnp.where(advance, a, b_), obs_new, obs),
         wind_state=jnp.where(advance, wind_state, carry.wind_state),
         status=jnp.where(running, new_status, carry.status),
-        fail_time=jnp.where(running & (new_status != STATUS_OK), t, carry.fail_time),
+        fail_time=jnp.where(running & (new_status != Status.OK), t, carry.fail_time),
     )
-    _, forces = _controls_and_forces(x, ubar, case.params)
-    est_err = jnp.stack([y_est[:3, 0] - x[0:3], y_est[:3, 1] - x[6:9]], axis=1)
+    _, forces = plant.actuators(x, ubar)
+    est_err = y_est[:3, 0:2] - plant.position_velocity(x)
     summary = StepSummary(
         tracking_error=e_now,
         rotor_forces=forces,
         inputs=ubar,
         estimation_error=est_err,
-        tilt=jnp.maximum(jnp.abs(x[4]), jnp.abs(x[5])),
+        tilt=plant.tilt(x),
         status=next_carry.status,
     )
     record = _StepRecord(
@@ -493,16 +387,10 @@ def _step(loop, case, config, carry, k, wind_process):
     return next_carry, summary, record
 
 
-def _controls_and_forces(x, ubar, params):
-    """The applied controls $(u_1 = \\zeta, u_2, u_3, u_4)$ and the rotor forces they need."""
-    controls = jnp.concatenate([x[12:13], ubar[1:]])
-    return controls, rotor_forces(controls, params)
-
-
 def _fast_signals(case: Case, rec: _StepRecord):
     """The signals of a step whose block extremes `Signals` carries: rotor forces and
     disturbance estimate."""
-    return _controls_and_forces(rec.x, rec.inputs, case.params)[1], rec.disturbance_estimate
+    return case.plant.actuators(rec.x, rec.inputs)[1], rec.disturbance_estimate
 
 
 def _signals(
@@ -513,9 +401,9 @@ def _signals(
     t = jnp.asarray(k, jnp.float64) * config.dt
     x, ubar = rec.x, rec.inputs
     yd = loop.reference.derivatives(t, 4)
-    args = PlantArgs(params=case.params, disturbance=case.disturbance, wind=rec.wind)
-    true_der = true_output_derivatives(t, x, ubar, args)
-    controls, forces = _controls_and_forces(x, ubar, case.params)
+    args = PlantArgs(disturbance=case.disturbance, wind=rec.wind)
+    true_der = case.plant.output_derivatives(t, x, ubar, args, 4)
+    controls, forces = case.plant.actuators(x, ubar)
     if extremes is None:
         own = _fast_signals(case, rec)
         extremes = (own, own)
@@ -526,7 +414,7 @@ def _signals(
         reference=yd,
         true_derivatives=true_der,
         estimates=rec.estimates,
-        tracking_error=output(x) - yd[0],
+        tracking_error=case.plant.output(x) - yd[0],
         virtual_input=rec.virtual_input,
         inputs=ubar,
         controls=controls,
@@ -593,7 +481,7 @@ def initial_state(
     state drawn from its stationary distribution. Every simulation starts here: without
     JAX's float64 mode it raises RuntimeError (`require_x64`)."""
     require_x64()
-    obs = loop.observer.init(output(case.x0), case.observer_offset, case.yaw_offset)
+    obs = loop.observer.init(case.plant.output(case.x0), case.observer_offset, case.yaw_offset)
     wind0 = (
         jnp.zeros(5, jnp.float64)
         if process is None
@@ -603,7 +491,7 @@ def initial_state(
         x=case.x0,
         observer=obs,
         wind_state=wind0,
-        status=jnp.asarray(STATUS_OK, jnp.int32),
+        status=jnp.asarray(Status.OK, jnp.int32),
         fail_time=jnp.asarray(jnp.inf, jnp.float64),
     )
 

@@ -65,6 +65,7 @@ from ._disturbances import PAPER_SWITCH_TIMES
 from ._scenarios import DERIVATIVE_SOURCES, INNER_STATES, PAPER_DEFAULTS, SCENARIOS
 from ._turbulence import FT as _FT
 from ._turbulence import MAX_ALTITUDE_FT, w20_speed
+from ._validation import inside, interval_text
 
 DISTRIBUTIONS = {
     "normal": ("mean", "std"),
@@ -112,21 +113,15 @@ class Quantity:
     def key(self) -> str:
         return self.name.rsplit(".", 1)[1]
 
+    def _interval(self) -> dict:
+        return dict(low=self.low, high=self.high, low_inclusive=self.low_inclusive,
+                    high_inclusive=self.high_inclusive)  # fmt: skip
+
     def range_text(self) -> str:
-        lo = "[" if self.low_inclusive else "("
-        hi = "]" if self.high_inclusive else ")"
-        return (
-            f"{lo}{'-inf' if self.low is None else self.low}, "
-            f"{'inf' if self.high is None else self.high}{hi}"
-        )
+        return interval_text(**self._interval())
 
     def in_range(self, arr: np.ndarray) -> bool:
-        ok = np.isfinite(arr)
-        if self.low is not None:
-            ok &= (arr >= self.low) if self.low_inclusive else (arr > self.low)
-        if self.high is not None:
-            ok &= (arr <= self.high) if self.high_inclusive else (arr < self.high)
-        return bool(np.all(ok))
+        return bool(np.all(inside(arr, **self._interval())))
 
 
 _POS = dict(low=0.0)

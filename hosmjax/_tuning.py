@@ -116,7 +116,6 @@ from ._montecarlo import (
 from ._observer import HOSMObserver
 from ._plots import new_figure, save_figure
 from ._simulation import (
-    STATUS_OK,
     Case,
     ClosedLoop,
     SimulationConfig,
@@ -124,6 +123,7 @@ from ._simulation import (
     initial_state,
     wind_process,
 )
+from ._status import Status
 from ._study import parse_study
 from ._validation import check_choice, check_range
 
@@ -203,7 +203,7 @@ def run_metrics(
         t = jnp.asarray(k, jnp.float64) * config.dt
         # a step counts while the case still runs after it: the failing step's values
         # (a singular inner loop's forces) never enter the objective or its gradient
-        return (carry, metric.update(acc, out, t, out.status == STATUS_OK)), None
+        return (carry, metric.update(acc, out, t, out.status == Status.OK)), None
 
     if checkpoint:
         step = jax.checkpoint(step)
@@ -218,7 +218,7 @@ def run_metrics(
                                    jnp.arange(n // segment))  # fmt: skip
     values = metric.finalize(acc, final.status, final.fail_time, config)
     duration = n * config.dt
-    failed = final.status != STATUS_OK
+    failed = final.status != Status.OK
     lost = jnp.where(failed, 1.0 - jnp.minimum(final.fail_time, duration) / duration, 0.0)
     tracking = acc[0]  # `TrackingError`'s sums: the mean over the whole window, failed or not
     return CaseMetrics(
@@ -972,25 +972,38 @@ def tune_cma(
         es, best_train, gen = saved["es"], saved["best_train"], saved["gen"]
         np.random.set_state(saved["numpy_random"])
 
-    def save():
+    def save(gen, best_train):
         ev.save(dict(es=es, best_train=best_train, gen=gen, numpy_random=np.random.get_state()))
 
-    if saved is None:
-        save()
-    while _budget_left(ev, budget_s, gen, generations):
-        gen += 1
-        xs = es.ask()
-        fs = ev.population(np.stack(xs))
+    def tell(xs, fs):
         es.tell(xs, [float(f) if np.isfinite(f) else 1e30 for f in fs])
+
+    if saved is None:
+        save(gen, best_train)
+    return _population_loop(ev, budget_s, generations, gen, best_train, es.ask, tell, save)
+
+
+def _population_loop(ev, budget_s, limit, count, best_train, ask, tell, save):
+    """The loop of the population methods (CMA-ES, random search): each iteration simulates
+    the candidates `ask()` on the training batch, passes their values to `tell(xs, fs)`,
+    validates the best candidate when it improves on the best so far and calls
+    `save(count, best_train)`; it runs until `_budget_left` says stop (`limit` iterations or
+    `budget_s` seconds)."""
+    while _budget_left(ev, budget_s, count, limit):
+        count += 1
+        xs = ask()
+        fs = ev.population(np.stack(xs))
+        tell(xs, fs)
         i = int(np.argmin(fs))
-        row = dict(step=gen, train=float(fs[i]), failed_candidates=int(np.sum(~np.isfinite(fs))))
+        row = dict(step=count, train=float(fs[i]),
+                   failed_candidates=int(np.sum(~np.isfinite(fs))))  # fmt: skip
         if fs[i] < best_train:
             best_train = float(fs[i])
             row["valid"] = ev.validate(xs[i], best_train)
         ev.record(**row)
-        save()
+        save(count, best_train)
     ev.finished = True
-    save()
+    save(count, best_train)
     return ev.result(), ev.history
 
 
@@ -1024,25 +1037,15 @@ def tune_random(
     else:
         rng, best_train, b = saved["rng"], saved["best_train"], saved["b"]
 
-    def save():
+    def save(b, best_train):
         ev.save(dict(rng=rng, best_train=best_train, b=b))
 
+    def ask():
+        return np.asarray(ev.flat0)[None] + sigma * rng.standard_normal((batch_size, ev.flat0.size))
+
     if saved is None:
-        save()
-    while _budget_left(ev, budget_s, b, batches):
-        b += 1
-        xs = np.asarray(ev.flat0)[None] + sigma * rng.standard_normal((batch_size, ev.flat0.size))
-        fs = ev.population(xs)
-        i = int(np.argmin(fs))
-        row = dict(step=b, train=float(fs[i]), failed_candidates=int(np.sum(~np.isfinite(fs))))
-        if fs[i] < best_train:
-            best_train = float(fs[i])
-            row["valid"] = ev.validate(xs[i], best_train)
-        ev.record(**row)
-        save()
-    ev.finished = True
-    save()
-    return ev.result(), ev.history
+        save(b, best_train)
+    return _population_loop(ev, budget_s, batches, b, best_train, ask, lambda xs, fs: None, save)
 
 
 # --------------------------------------------------------------------------------------

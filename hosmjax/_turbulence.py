@@ -105,6 +105,8 @@ import numpy as np
 from jax.scipy.linalg import block_diag, expm
 from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray
 
+from ._validation import check_range, check_shape
+
 __all__ = [
     "DrydenTurbulence",
     "DiscreteDryden",
@@ -148,19 +150,6 @@ def _float(x: ArrayLike) -> Array:
     return jnp.asarray(x, dtype=jnp.result_type(float))
 
 
-def _is_concrete(x) -> bool:
-    return not isinstance(x, jax.core.Tracer)
-
-
-def _check(name: str, value, ok, allowed: str) -> None:
-    """Raise `ValueError` if a concrete `value` fails `ok`; tracers are not checked."""
-    if not _is_concrete(value):
-        return
-    arr = np.asarray(value)
-    if not np.all(ok(arr)):
-        raise ValueError(f"{name} must be {allowed}; got {arr.tolist()!r}")
-
-
 @jax.jit
 def _low_altitude_parameters(
     w20: Float[Array, "*b"], altitude: Float[Array, "*b"]
@@ -199,16 +188,13 @@ class DrydenTurbulence(eqx.Module):
     scale_length: Float[Array, "*batch 3"] = eqx.field(converter=_float)
 
     def __check_init__(self):
-        _check("airspeed", self.airspeed, lambda v: v > 0, "> 0 m/s")
-        _check("altitude", self.altitude, lambda v: v > 0, "> 0 m")
-        if self.sigma.shape[-1:] != (3,):
-            raise ValueError(f"sigma must have trailing shape (3,); got {self.sigma.shape}")
-        if self.scale_length.shape[-1:] != (3,):
-            raise ValueError(
-                f"scale_length must have trailing shape (3,); got {self.scale_length.shape}"
-            )
-        _check("sigma", self.sigma, lambda v: v >= 0, ">= 0 m/s (componentwise)")
-        _check("scale_length", self.scale_length, lambda v: v > 0, "> 0 m (componentwise)")
+        check_range("DrydenTurbulence.airspeed", self.airspeed, low=0.0, note=" m/s")
+        check_range("DrydenTurbulence.altitude", self.altitude, low=0.0, note=" m")
+        check_shape("DrydenTurbulence.sigma", self.sigma, (3,))
+        check_shape("DrydenTurbulence.scale_length", self.scale_length, (3,))
+        check_range("DrydenTurbulence.sigma", self.sigma, low=0.0, low_inclusive=True,
+                    note=" m/s")  # fmt: skip
+        check_range("DrydenTurbulence.scale_length", self.scale_length, low=0.0, note=" m")
 
     @classmethod
     def from_intensity(
@@ -231,16 +217,15 @@ class DrydenTurbulence(eqx.Module):
         if isinstance(intensity, str):
             w20 = _float(w20_speed(intensity))
         else:
-            _check("intensity", intensity, lambda v: v >= 0, "a W20 wind speed >= 0 m/s")
+            check_range("intensity", intensity, low=0.0, low_inclusive=True,
+                        note=" (a W20 wind speed in m/s)")  # fmt: skip
             w20 = _float(intensity)
-        _check("airspeed", airspeed, lambda v: v > 0, "> 0 m/s")
-        _check(
-            "altitude",
-            altitude,
-            lambda v: (v > 0) & (v < MAX_ALTITUDE_FT * FT),
-            f"in (0, {MAX_ALTITUDE_FT * FT:g}) m (low-altitude model, h < 1000 ft; medium/high"
-            " altitude is not implemented)",
-        )
+        check_range("airspeed", airspeed, low=0.0, note=" m/s")
+        check_range(
+            "altitude", altitude, low=0.0, high=MAX_ALTITUDE_FT * FT,
+            note=" m (the low-altitude model, h < 1000 ft; medium and high altitude are not "
+            "implemented)",
+        )  # fmt: skip
         # Common (batch) shape for all fields, so the model stacks / vmaps consistently.
         w20, airspeed, altitude = jnp.broadcast_arrays(w20, _float(airspeed), _float(altitude))
         sigma, scale_length = _low_altitude_parameters(w20, altitude)
@@ -287,7 +272,7 @@ class DrydenTurbulence(eqx.Module):
 
         Works on batched models (leading batch dimensions) and under `jit` / `vmap`.
         """
-        _check("dt", dt, lambda v: v > 0, "> 0 s")
+        check_range("dt", dt, low=0.0, note=" s")
         dt = jnp.broadcast_to(_float(dt), self.airspeed.shape)
         eps = dt[..., None] / self.time_constant  # (..., 3), dt / T_i
         ad_u, l_u = _discretize_first_order(eps[..., 0])
@@ -470,7 +455,7 @@ def dryden_sample(
     """
     if not isinstance(n_steps, int | np.integer) or n_steps < 0:
         raise ValueError(f"n_steps must be a non-negative int; got {n_steps!r}")
-    _check("dt", dt, lambda v: v > 0, "> 0 s")
+    check_range("dt", dt, low=0.0, note=" s")
     return _sample(turbulence, key, int(n_steps), _float(dt))
 
 

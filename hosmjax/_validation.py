@@ -32,25 +32,41 @@ def check_range(
     high: float | None = None,
     low_inclusive: bool = False,
     high_inclusive: bool = False,
+    note: str = "",
 ) -> None:
-    """Raise `ValueError` unless every element of `value` lies in the stated interval.
+    """Raise `ValueError` unless every element of `value` is finite and lies in the stated
+    interval; tracers are not checked.
 
-    The message names the field, the allowed range and the offending value.
+    The message names the field, the allowed range (with `note`, e.g. its units or why)
+    and the offending values.
     """
     if not is_concrete(value):
         return
     arr = np.asarray(value, dtype=np.float64)
-    lo_b = "[" if low_inclusive else "("
-    hi_b = "]" if high_inclusive else ")"
-    rng = f"{lo_b}{'-inf' if low is None else low}, {'inf' if high is None else high}{hi_b}"
-    bad = ~np.isfinite(arr)
-    if low is not None:
-        bad |= (arr < low) if low_inclusive else (arr <= low)
-    if high is not None:
-        bad |= (arr > high) if high_inclusive else (arr >= high)
+    bad = ~inside(arr, low=low, high=high, low_inclusive=low_inclusive,
+                  high_inclusive=high_inclusive)  # fmt: skip
     if np.any(bad):
         offending = arr[bad].ravel()[:3]
-        raise ValueError(f"{name} must lie in {rng}; got {offending.tolist()}")
+        rng = interval_text(low, high, low_inclusive, high_inclusive)
+        raise ValueError(f"{name} must lie in {rng}{note}; got {offending.tolist()}")
+
+
+def interval_text(low=None, high=None, low_inclusive=False, high_inclusive=False) -> str:
+    """The interval as a message writes it: `(0.0, inf)`, `[1, 10]`."""
+    lo_b = "[" if low_inclusive else "("
+    hi_b = "]" if high_inclusive else ")"
+    return f"{lo_b}{'-inf' if low is None else low}, {'inf' if high is None else high}{hi_b}"
+
+
+def inside(arr, *, low=None, high=None, low_inclusive=False, high_inclusive=False):
+    """Elementwise: finite and inside the interval (the test of `check_range`)."""
+    arr = np.asarray(arr, dtype=np.float64)
+    ok = np.isfinite(arr)
+    if low is not None:
+        ok &= (arr >= low) if low_inclusive else (arr > low)
+    if high is not None:
+        ok &= (arr <= high) if high_inclusive else (arr < high)
+    return ok
 
 
 def check_choice(name: str, value, allowed) -> None:

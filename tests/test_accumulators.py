@@ -22,10 +22,10 @@ def _run(metric, loop, case, after=False):
 
     def step(c, k):
         carry, acc = c
-        alive = carry.status == hj.STATUS_OK
+        alive = carry.status == hj.Status.OK
         carry, s = hj.control_step(loop, case, CFG, carry, k, False, process)
         t = jnp.asarray(k, jnp.float64) * CFG.dt
-        return (carry, metric.update(acc, s, t, s.status == hj.STATUS_OK if after else alive)), None
+        return (carry, metric.update(acc, s, t, s.status == hj.Status.OK if after else alive)), None
 
     c0 = (hj.initial_state(loop, case, process), metric.init())
     (final, acc), _ = jax.lax.scan(step, c0, jnp.arange(CFG.n_steps))
@@ -37,7 +37,7 @@ def trajectory():
     """Scenario (c) of the paper for 1 s, every step logged (numpy arrays)."""
     loop, case = hj.paper_loop(), hj.paper_case("c")
     res = jax.jit(hj.simulate, static_argnums=2)(loop, case, CFG)
-    assert int(res.status) == hj.STATUS_OK
+    assert int(res.status) == hj.Status.OK
     tr = jax.tree_util.tree_map(np.asarray, eqx.filter(res.trajectory, eqx.is_array))
     return loop, case, tr
 

@@ -72,9 +72,9 @@ def test_bound_programs_integrate_what_they_claim():
 
     plant = np.asarray(jax.jit(jax.vmap(programs["plant step alone"]))(cases))
     case = jax.tree_util.tree_map(lambda a: a[1], cases)
-    args = hj.PlantArgs(params=case.params, disturbance=case.disturbance, wind=jnp.zeros(3))
+    args = hj.PlantArgs(disturbance=case.disturbance, wind=jnp.zeros(3))
     sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(lambda t, x, a: hj.plant_dynamics(t, x, jnp.zeros(4), a)),
+        diffrax.ODETerm(lambda t, x, a: case.plant.vector_field(t, x, jnp.zeros(4), a)),
         diffrax.Dopri8(), t0=0.0, t1=0.05, dt0=1e-3, y0=case.x0, args=args,
         stepsize_controller=diffrax.PIDController(rtol=1e-13, atol=1e-15),
     )  # fmt: skip

@@ -3,37 +3,14 @@
 import numpy as np
 import pytest
 import xarray as xr
+from small_studies import small_study
 
 import hosmjax as hj
 from hosmjax._cli import main
 
-BASE = """
-[study]
-name = "tiny_compare"
-cases = 3
-seed = 9
-scenario = "b"
-log_cases = 0
-
-[simulation]
-dt = 0.002
-duration = 1.0
-
-[metrics]
-settle_time = 0.2
-
-[plant]
-m = {dist = "normal", mean = 2.0, std = 0.1}
-
-[disturbance.sinusoid]
-switch_time = 0.3
-
-[noise]
-std = {grid = [0.0, 1e-3]}
-
-[initial]
-estimate_scale = 0.0
-"""
+BASE = small_study(
+    "tiny_compare", seed=9, settle_time=0.2, noise="[0.0, 1e-3]", estimate_scale=0.0
+)
 COMPARE = BASE + """
 [compare]
 designs = ["observer", "extended_state"]

@@ -120,7 +120,7 @@ def test_bad_linear_observer_parameters_name_the_field():
 
 def _paper_case_without_offsets(name="b"):
     c = hj.paper_case(name)
-    return hj.Case(params=c.params, x0=c.x0, disturbance=c.disturbance)
+    return hj.Case(plant=c.plant, x0=c.x0, disturbance=c.disturbance)
 
 
 @pytest.mark.parametrize("name", ["high_gain", "extended_state"])
@@ -132,7 +132,7 @@ def test_linear_observers_close_the_paper_loop(name):
     loop = hj.paper_loop(derivative_source=name)
     cfg = hj.SimulationConfig(dt=1e-3, duration=30.0, log_every=100)
     tr = hj.simulate_batch(loop, hj.stack_cases([_paper_case_without_offsets()]), cfg).trajectory
-    assert int(np.asarray(tr.status)[0, -1]) == hj.STATUS_OK
+    assert int(np.asarray(tr.status)[0, -1]) == hj.Status.OK
     e = np.asarray(tr.tracking_error)[0, -1, :3]
     assert np.max(np.abs(e)) < 5e-3, e
     est, true = np.asarray(tr.estimates)[0, -1], np.asarray(tr.true_derivatives)[0, -1]
@@ -150,8 +150,8 @@ def test_linear_observers_peak_where_the_hosm_observer_does_not():
         for obs in (hj.HighGainObserver(epsilon=1 / w), hj.ExtendedStateObserver(w)):
             res = hj.simulate_batch(hj.ClosedLoop(observer=obs), cases, cfg)
             status, fail = int(res.status[0]), float(res.fail_time[0])
-            assert status in (hj.STATUS_SINGULAR, hj.STATUS_TILT) and fail < 1.0, (obs, w)
+            assert status in (hj.Status.SINGULAR, hj.Status.TILT_LIMIT) and fail < 1.0, (obs, w)
             if w >= 20.0:
-                assert status == hj.STATUS_SINGULAR and fail < 0.01, (obs, w, fail)
+                assert status == hj.Status.SINGULAR and fail < 0.01, (obs, w, fail)
     res = hj.simulate_batch(hj.ClosedLoop(), cases, cfg)
-    assert int(res.status[0]) == hj.STATUS_OK
+    assert int(res.status[0]) == hj.Status.OK

@@ -117,8 +117,8 @@ def test_study_runs_and_fails_where_expected(reference, study):
     assert ds.case.values.tolist() == list(range(6))
     assert (out / "results.nc").exists() and (out / "traces.nc").exists()
     scale = ds["initial.estimate_scale"].values
-    assert np.all(ds.status.values[scale == 1.0] == hj.STATUS_OK)
-    assert np.all(ds.status.values[scale == 300.0] != hj.STATUS_OK)
+    assert np.all(ds.status.values[scale == 1.0] == hj.Status.OK)
+    assert np.all(ds.status.values[scale == 300.0] != hj.Status.OK)
     assert np.all(np.isfinite(ds.fail_time.values[scale == 300.0]))
     assert ds.attrs["study_toml"] == STUDY
     assert ds.attrs["hosmjax_version"] == hj.__version__
@@ -144,7 +144,7 @@ def test_failing_case_does_not_change_other_cases(reference, study):
     # case 0 next to a failing case (3), and alone (padded with itself)
     _, with_failure, _ = run_cases(study, [0, 3], CHUNK)
     _, alone, _ = run_cases(study, [0], CHUNK)
-    assert with_failure["status"][1] != hj.STATUS_OK
+    assert with_failure["status"][1] != hj.Status.OK
     for name in ("tracking_rms", "estimation_rms", "rotor_force_tv", "settling_time"):
         ref = ds[name].sel(case=0).values
         np.testing.assert_array_equal(with_failure[name][0], ref)
@@ -232,8 +232,8 @@ def test_study_with_gains_file_runs_with_those_gains(tuned_run, reference, study
         assert name in ref and name not in ds
     # same cases (inputs, failures), other numbers than with the study's own gains
     np.testing.assert_array_equal(ds["plant.m"].values, ref["plant.m"].values)
-    ok = ref.status.values == hj.STATUS_OK
-    assert np.array_equal(ds.status.values == hj.STATUS_OK, ok)
+    ok = ref.status.values == hj.Status.OK
+    assert np.array_equal(ds.status.values == hj.Status.OK, ok)
     rel = np.abs(ds.tracking_rms.values[ok] / ref.tracking_rms.values[ok] - 1.0)
     assert rel.min() > 1e-3, rel
     # and the numbers of a direct simulation with `TunableGains.apply`

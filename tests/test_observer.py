@@ -76,7 +76,7 @@ def test_bad_observer_options_name_the_field():
 def test_three_scenarios_run_as_one_batch_without_nan(paper_batch):
     result, ds = paper_batch
     assert ds.sizes["case"] == len(SCEN)
-    assert np.all(ds.final_status.values == hj.STATUS_OK)
+    assert np.all(ds.final_status.values == hj.Status.OK)
     for name in ("true_state", "estimate", "rotor_forces", "lumped_disturbance"):
         assert np.all(np.isfinite(ds[name].values)), name
 
@@ -114,7 +114,7 @@ def test_lumped_disturbance_equals_formula_13_with_true_inner_state():
     dist = hj.SwitchedSinusoid(amplitude=amp, frequency=w, phase=ph, switch_time=0.0)
     params = hj.QuadrotorParams(m=1.9, Ix=1.1, Iy=1.3, Iz=1.6)
     base = hj.paper_case("a", params=params)
-    case = hj.Case(params=params, x0=base.x0, disturbance=dist)
+    case = hj.Case(plant=base.plant, x0=base.x0, disturbance=dist)
     loop = hj.ClosedLoop(nominal=params, observer=hj.TrueDerivatives(),
                          controller=hj.FeedbackLinearization(state=hj.TrueState()))  # fmt: skip
     cfg = hj.SimulationConfig(dt=1e-2, duration=2.0, log_every=10)

@@ -85,7 +85,7 @@ def _perturbed_cases(n, seed=0, singular=None):
         )
         case = hj.paper_case("c", params=params)
         if i == singular:
-            case = hj.Case(params=params, x0=case.x0.at[12].set(0.0), disturbance=case.disturbance)
+            case = eqx.tree_at(lambda c: c.x0, case, case.x0.at[12].set(0.0))
         cases.append(case)
     return hj.stack_cases(cases)
 
@@ -97,10 +97,10 @@ def test_batch_of_1024_with_one_singular_case():
     with_bad = hj.simulate_batch(loop, _perturbed_cases(1024, singular=bad), cfg)
     clean = hj.simulate_batch(loop, _perturbed_cases(1024), cfg)
     status = np.asarray(with_bad.status)
-    assert status[bad] == hj.STATUS_SINGULAR
+    assert status[bad] == hj.Status.SINGULAR
     assert float(with_bad.fail_time[bad]) == 0.0
     others = np.arange(1024) != bad
-    assert np.all(status[others] == hj.STATUS_OK)
+    assert np.all(status[others] == hj.Status.OK)
     for name in ("state", "inputs", "rotor_forces", "estimates"):
         a = np.asarray(getattr(with_bad.trajectory, name))
         b = np.asarray(getattr(clean.trajectory, name))
@@ -192,8 +192,10 @@ def test_bad_loop_options_name_the_field():
         hj.FeedbackLinearization(cos_min=1.5)
     with pytest.raises(ValueError, match="inner_state must be one of"):
         hj.inner_state("estimated")
-    with pytest.raises(ValueError, match="ClosedLoop.tilt_limit"):
-        hj.ClosedLoop(tilt_limit=2.0)
+    with pytest.raises(ValueError, match="Quadrotor.tilt_limit"):
+        hj.Quadrotor(tilt_limit=2.0)
+    with pytest.raises(TypeError, match="Case.plant must be an AbstractPlant"):
+        hj.Case(plant=hj.QuadrotorParams())  # the parameters are the plant's field
     with pytest.raises(ValueError, match="Case.noise_std"):
         hj.Case(noise_std=-0.1)
 
@@ -214,25 +216,25 @@ def test_no_noise_stream_equals_zero_noise():
 
 def _plant_args_and_state(seed=0):
     case = hj.paper_case("b")
-    args = hj.PlantArgs(params=case.params, disturbance=case.disturbance, wind=jnp.zeros(3))
+    args = hj.PlantArgs(disturbance=case.disturbance, wind=jnp.zeros(3))
     rng = np.random.default_rng(seed)
-    x = np.array(hj.hover_state(case.params), dtype=float)
+    x = np.array(case.plant.default_state(), dtype=float)
     x[:12] += 0.1 * rng.standard_normal(12)
     u = jnp.asarray([0.3, 0.02, -0.01, 0.005])
-    return jnp.asarray(x), u, args
+    return case.plant, jnp.asarray(x), u, args
 
 
 def test_plant_step_equals_diffrax_rk4_on_the_array_field():
     """The plant steps the state as a tuple of scalars; one RK4 step of diffrax on the
-    (14,) array field `plant_dynamics` gives the same state to rounding."""
+    (14,) array field `Quadrotor.vector_field` gives the same state to rounding."""
     solver = hj.SimulationConfig().solver
-    term = diffrax.ODETerm(lambda t, x, a: hj.plant_dynamics(t, x, a[0], a[1]))
     for seed in range(3):
-        x, u, args = _plant_args_and_state(seed)
+        plant, x, u, args = _plant_args_and_state(seed)
+        term = diffrax.ODETerm(lambda t, x, a, p=plant: p.vector_field(t, x, a[0], a[1]))
         t0, t1 = jnp.asarray(45.0), jnp.asarray(45.0 + 1e-2)  # every force switched on
         state = solver.init(term, t0, t1, x, (u, args))
         want = solver.step(term, t0, t1, x, (u, args), state, made_jump=False)[0]
-        got = jax.jit(hj.plant_step, static_argnums=(0, 4))(solver, x, u, t0, 1e-2, args)
+        got = jax.jit(hj.plant_step, static_argnums=(0, 5))(solver, plant, x, u, t0, 1e-2, args)
         scale = np.maximum(np.abs(np.asarray(want)), 1.0)
         assert np.max(np.abs(np.asarray(got - want)) / scale) < 1e-14
         assert not np.array_equal(np.asarray(got), np.asarray(x))
@@ -241,10 +243,10 @@ def test_plant_step_equals_diffrax_rk4_on_the_array_field():
 def test_plant_step_converges_at_fourth_order():
     """Error of `substeps` RK4 steps over 0.2 s with the input held, against an adaptive
     Dopri8 solution: the fitted order is 4."""
-    x, u, args = _plant_args_and_state(1)
+    plant, x, u, args = _plant_args_and_state(1)
     t0, h = 45.0, 0.2
     ref = diffrax.diffeqsolve(
-        diffrax.ODETerm(lambda t, x_, a: hj.plant_dynamics(t, x_, u, a)),
+        diffrax.ODETerm(lambda t, x_, a: plant.vector_field(t, x_, u, a)),
         diffrax.Dopri8(),
         t0=t0,
         t1=t0 + h,
@@ -256,8 +258,9 @@ def test_plant_step_converges_at_fourth_order():
     ).ys[-1]
     solver = hj.SimulationConfig().solver
     subs = (1, 2, 4, 8)
+    t0_ = jnp.asarray(t0)
     errs = [
-        float(jnp.max(jnp.abs(hj.plant_step(solver, x, u, jnp.asarray(t0), h, args, n) - ref)))
+        float(jnp.max(jnp.abs(hj.plant_step(solver, plant, x, u, t0_, h, args, n) - ref)))
         for n in subs
     ]
     slope = np.polyfit(np.log(h / np.asarray(subs)), np.log(errs), 1)[0]

@@ -40,10 +40,10 @@ def test_unrolled_rk4_step_equals_diffrax_tableau_step():
     assert r_u == diffrax.RESULTS.successful
     assert float(jnp.max(jnp.abs(e_u))) > 1e-6  # the estimate is against Euler: not zero
 
-    x, u, args = _plant_args_and_state(2)
+    plant, x, u, args = _plant_args_and_state(2)
     t0 = jnp.asarray(45.0)  # every disturbance switched on
-    got = hj.plant_step(hj.UnrolledRK4(), x, u, t0, 1e-2, args)
-    want = hj.plant_step(hj.RK4(scan_kind="bounded"), x, u, t0, 1e-2, args)
+    got = hj.plant_step(hj.UnrolledRK4(), plant, x, u, t0, 1e-2, args)
+    want = hj.plant_step(hj.RK4(scan_kind="bounded"), plant, x, u, t0, 1e-2, args)
     scale = np.maximum(np.abs(np.asarray(want)), 1.0)
     assert np.max(np.abs(np.asarray(got - want)) / scale) < 1e-14
 
@@ -81,11 +81,11 @@ def test_unrolled_rk4_in_diffeqsolve_matches_known_solution_at_fourth_order():
 def test_unrolled_rk4_derivatives_equal_the_tableau_solvers():
     """Forward- and reverse-mode derivatives of the plant step with respect to the state
     and the input agree with those through diffrax's stage loop to rounding."""
-    x, u, args = _plant_args_and_state(0)
+    plant, x, u, args = _plant_args_and_state(0)
     t0 = jnp.asarray(45.0)
 
     def step(solver):
-        return lambda x_, u_: hj.plant_step(solver, x_, u_, t0, 1e-2, args)
+        return lambda x_, u_: hj.plant_step(solver, plant, x_, u_, t0, 1e-2, args)
 
     for transform in (jax.jacfwd, jax.jacrev):
         got = transform(step(hj.UnrolledRK4()), argnums=(0, 1))(x, u)

@@ -9,37 +9,16 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import xarray as xr
+from small_studies import small_study
 
 import hosmjax as hj
 
-STUDY = """
-[study]
-name = "own_designs"
-cases = 3
-seed = 5
-scenario = "b"
-log_cases = 0
-
-[simulation]
-dt = 0.002
-duration = 1.0
-
-[metrics]
-settle_time = 0.5
-
-[plant]
-m = {dist = "normal", mean = 2.0, std = 0.1}
-
-[disturbance.sinusoid]
-phase = {dist = "uniform", low = 0.0, high = 3.0}
-switch_time = 0.5
-
-[noise]
-std = {grid = [0.0, 1e-4]}
-
-[initial]
-estimate_scale = 0.0
-"""
+STUDY = small_study(
+    "own_designs",
+    sinusoid='phase = {dist = "uniform", low = 0.0, high = 3.0}\nswitch_time = 0.5',
+    noise="[0.0, 1e-4]",
+    estimate_scale=0.0,
+)
 
 
 class WrappedHOSM(hj.AbstractDerivativeSource):
@@ -183,7 +162,7 @@ def test_own_design_and_reparameterisation_take_a_tuning_step():
     gradient through the user's `expm` discretization, the exact training objective never
     rises, and the accepted step moves the bandwidth."""
     cases = hj.stack_cases([
-        hj.Case(params=c.params, x0=c.x0, disturbance=c.disturbance, noise_std=1e-4,
+        hj.Case(plant=c.plant, x0=c.x0, disturbance=c.disturbance, noise_std=1e-4,
                 key=jax.random.PRNGKey(i))
         for i, c in enumerate([hj.paper_case("b"), hj.paper_case("c")])
     ])  # fmt: skip

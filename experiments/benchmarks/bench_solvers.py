@@ -37,9 +37,9 @@ SOLVERS = {
 def programs(n: int, seed: int = 0) -> tuple[dict, tuple]:
     """The compiled programs `{(solver, kind): fn}` and their arguments `(x, u)`."""
     case = hj.paper_case("b")
-    args = hj.PlantArgs(params=case.params, disturbance=case.disturbance, wind=jnp.zeros(3))
+    args = hj.PlantArgs(disturbance=case.disturbance, wind=jnp.zeros(3))
     rng = np.random.default_rng(seed)
-    x = np.tile(np.asarray(hj.hover_state(case.params)), (n, 1))
+    x = np.tile(np.asarray(case.plant.default_state()), (n, 1))
     x[:, :12] += 0.1 * rng.standard_normal((n, 12))
     u = np.array([0.3, 0.02, -0.01, 0.005]) + 1e-3 * rng.standard_normal((n, 4))
     xs, us = jnp.asarray(x), jnp.asarray(u)
@@ -49,7 +49,7 @@ def programs(n: int, seed: int = 0) -> tuple[dict, tuple]:
         solver = make()
 
         def step(x_, u_, solver=solver):
-            return hj.plant_step(solver, x_, u_, t0, 1e-3, args)
+            return hj.plant_step(solver, case.plant, x_, u_, t0, 1e-3, args)
 
         def jvp(x_, u_, step=step):
             return jax.jvp(step, (x_, u_), (jnp.ones_like(x_), jnp.ones_like(u_)))

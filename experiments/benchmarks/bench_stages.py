@@ -61,7 +61,7 @@ def stages(n: int):
     nominal = loop.nominal
     x = _states(n)
     u = jnp.tile(jnp.array([0.0, 0.01, -0.01, 0.001]), (n, 1))
-    params = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (n,)), case1.params)
+    plants = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (n,)), case1.plant)
     dist = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (n,) + a.shape), case1.disturbance)
     small = 1e-300  # feeds an output back without changing the input
 
@@ -69,19 +69,19 @@ def stages(n: int):
         t = jnp.asarray(i, jnp.float64) * dt
 
         def one(xi, ui, p, d):
-            args = sim.PlantArgs(params=p, disturbance=d, wind=jnp.zeros(3))
-            return sim.plant_step(config.solver, xi, ui, t, dt, args)
+            args = hj.PlantArgs(disturbance=d, wind=jnp.zeros(3))
+            return hj.plant_step(config.solver, p, xi, ui, t, dt, args)
 
-        return jax.vmap(one)(c, u, params, dist)
+        return jax.vmap(one)(c, u, plants, dist)
 
     def rhs(i, c):
         t = jnp.asarray(i, jnp.float64) * dt
 
         def one(xi, ui, p, d):
-            args = sim.PlantArgs(params=p, disturbance=d, wind=jnp.zeros(3))
-            return xi + small * sim.plant_dynamics(t, xi, ui, args)
+            args = hj.PlantArgs(disturbance=d, wind=jnp.zeros(3))
+            return xi + small * p.vector_field(t, xi, ui, args)
 
-        return jax.vmap(one)(c, u, params, dist)
+        return jax.vmap(one)(c, u, plants, dist)
 
     def lie(i, c):
         def one(xi):

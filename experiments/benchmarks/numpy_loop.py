@@ -241,11 +241,12 @@ def hosmjax_cases(n_cases: int, seed: int = 0, scenario: str = "b"):
     full = lambda v: np.full(n_cases, float(v))  # noqa: E731
     params = hj.QuadrotorParams(
         m=prm[:, 0], Ix=prm[:, 1], Iy=prm[:, 2], Iz=prm[:, 3],
-        d=full(one.params.d), g=full(one.params.g), C=full(one.params.C),
+        d=full(one.plant.params.d), g=full(one.plant.params.g), C=full(one.plant.params.C),
     )  # fmt: skip
     position, psi = hj.PAPER_DEFAULTS["initial_position"], hj.PAPER_DEFAULTS["initial_yaw"]
     x0 = jax.vmap(lambda p: hj.hover_state(p, position=position, psi=psi))(params)
-    return eqx.tree_at(lambda c: (c.params, c.x0), batched, (params, x0))
+    plants = hj.Quadrotor(params=params, tilt_limit=full(one.plant.tilt_limit))
+    return eqx.tree_at(lambda c: (c.plant, c.x0), batched, (plants, x0))
 
 
 def cases_from_hosmjax(cases) -> Cases:
@@ -256,7 +257,7 @@ def cases_from_hosmjax(cases) -> Cases:
     if not isinstance(cases.disturbance, hj.SwitchedSinusoid):
         raise ValueError("only SwitchedSinusoid disturbances are implemented")
     a = lambda v: np.array(v, np.float64)
-    p = cases.params
+    p = cases.plant.params
     n = a(cases.x0).shape[0]
     pos0 = a(cases.x0)[:, 0:3]
     obs_pos = np.zeros((n, 3, 4))
@@ -639,11 +640,9 @@ def check_against_hosmjax(n_cases: int = 8, duration: float = 0.5, dt: float = 1
     # One plant step (RK4, disturbance switched on) at random states and inputs around the
     # switch-on times, against hosmjax's `plant_step`: the short loop run above ends before
     # the first switch-on at 10 s, and a longer one cannot resolve it (module docstring).
-    from hosmjax import _simulation as sim
-
     def hj_step(case, x, u, t):
-        args = sim.PlantArgs(params=case.params, disturbance=case.disturbance, wind=jnp.zeros(3))
-        return sim.plant_step(config.solver, x, u, t, dt, args, config.substeps)
+        args = hj.PlantArgs(disturbance=case.disturbance, wind=jnp.zeros(3))
+        return hj.plant_step(config.solver, case.plant, x, u, t, dt, args, config.substeps)
 
     hj_steps = jax.jit(jax.vmap(hj_step, in_axes=(0, 0, 0, None)))
     x = own.x0 + 0.1 * rng.standard_normal((14, n_cases))

@@ -180,12 +180,12 @@ def bound_programs(config: hj.SimulationConfig) -> dict:
         return jax.lax.scan(body, case.x0, jnp.arange(steps))[0]
 
     def plant(case):
-        args = hj.PlantArgs(params=case.params, disturbance=case.disturbance, wind=jnp.zeros(3))
+        args = hj.PlantArgs(disturbance=case.disturbance, wind=jnp.zeros(3))
         u = jnp.zeros(4)
 
         def body(x, k):
             t = jnp.asarray(k, jnp.float64) * dt
-            return hj.plant_step(solver, x, u, t, dt, args, config.substeps), None
+            return hj.plant_step(solver, case.plant, x, u, t, dt, args, config.substeps), None
 
         return jax.lax.scan(body, case.x0, jnp.arange(steps))[0]
 
