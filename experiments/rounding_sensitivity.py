@@ -17,20 +17,15 @@ from __future__ import annotations
 import argparse
 import glob
 import json
-import os
 from pathlib import Path
 
-if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (
-        os.environ.get("XLA_FLAGS", "")
-        + f" --xla_force_host_platform_device_count={os.cpu_count() or 1}"
-    ).strip()
+import hosmjax as hj  # noqa: E402  (loads no JAX)
+
+hj.split_host_devices()  # one XLA device per core, before JAX starts
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 import xarray as xr  # noqa: E402
-
-import hosmjax as hj  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)  # hosmjax computes in float64
 

@@ -33,6 +33,11 @@ _EXPORTS = {
         "TrackingError",
         "monte_carlo_metrics",
     ),
+    "._cluster": (
+        "COMPILE_CACHE",
+        "cluster_client",
+        "run_study_dask",
+    ),
     "._compare": (
         "compare_report",
         "comparison_rows",
@@ -86,6 +91,9 @@ _EXPORTS = {
         "same_gains",
         "save_gains",
         "tune_mask",
+    ),
+    "._host": (
+        "split_host_devices",
     ),
     "._lie": (
         "RELATIVE_DEGREE",
@@ -192,8 +200,10 @@ _EXPORTS = {
     ),
     "._solvers": (
         "RK4",
+        "SOLVERS",
         "AbstractUnrolledERK",
         "UnrolledRK4",
+        "named_solver",
     ),
     "._sources": (
         "AbstractDerivativeSource",
@@ -275,6 +285,11 @@ if TYPE_CHECKING:
         TrackingError,
         monte_carlo_metrics,
     )
+    from ._cluster import (
+        COMPILE_CACHE,
+        cluster_client,
+        run_study_dask,
+    )
     from ._compare import (
         compare_report,
         comparison_rows,
@@ -328,6 +343,9 @@ if TYPE_CHECKING:
         same_gains,
         save_gains,
         tune_mask,
+    )
+    from ._host import (
+        split_host_devices,
     )
     from ._lie import (
         RELATIVE_DEGREE,
@@ -434,8 +452,10 @@ if TYPE_CHECKING:
     )
     from ._solvers import (
         RK4,
+        SOLVERS,
         AbstractUnrolledERK,
         UnrolledRK4,
+        named_solver,
     )
     from ._sources import (
         AbstractDerivativeSource,
@@ -499,6 +519,7 @@ __all__ = [
     "AbstractUnrolledERK",
     "AerodynamicDrag",
     "COMPILER_OPTIONS",
+    "COMPILE_CACHE",
     "Case",
     "CaseMetrics",
     "ClosedLoop",
@@ -542,6 +563,7 @@ __all__ = [
     "RotorForceRange",
     "RotorForceVariation",
     "SCENARIOS",
+    "SOLVERS",
     "STATE_NAMES",
     "STATE_UNITS",
     "STATUS_NAMES",
@@ -572,6 +594,7 @@ __all__ = [
     "build_case",
     "case_metrics",
     "clip_rows",
+    "cluster_client",
     "compare_report",
     "comparison_rows",
     "control_step",
@@ -603,6 +626,7 @@ __all__ = [
     "loop_from_gains",
     "loop_gains",
     "monte_carlo_metrics",
+    "named_solver",
     "outer_loop",
     "output",
     "paper_case",
@@ -634,6 +658,7 @@ __all__ = [
     "run_metrics",
     "run_scenarios",
     "run_study",
+    "run_study_dask",
     "run_tuning",
     "same_gains",
     "sample_inputs",
@@ -644,6 +669,7 @@ __all__ = [
     "simulate",
     "simulate_batch",
     "solve_decoupling",
+    "split_host_devices",
     "split_indices",
     "stack_cases",
     "standard_gains",

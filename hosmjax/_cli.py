@@ -129,9 +129,22 @@ def _checkout_with(relative: str, command: str) -> Path:
                      "repository")  # fmt: skip
 
 
+def parse_cluster(spec: str) -> int:
+    """The number of workers of a ``local:N`` cluster spec (``--cluster``)."""
+    kind, _, n = spec.partition(":")
+    if kind != "local" or not n.isdigit() or int(n) < 1:
+        raise ValueError(f"--cluster must be local:N with N >= 1 worker processes; got {spec!r}")
+    return int(n)
+
+
+def _cluster_arg(spec: str) -> int:
+    try:
+        return parse_cluster(spec)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc).removeprefix("--cluster ")) from None
+
+
 def _cmd_montecarlo(args) -> int:
-    if args.distributed or args.coordinator:
-        hj.start_distributed(args.coordinator, args.num_processes, args.process_id)
     if args.chunk_size < 1:
         raise ValueError(f"--chunk-size must be >= 1 (cases per compiled batch); got "
                          f"{args.chunk_size}")  # fmt: skip
@@ -151,19 +164,25 @@ def _cmd_montecarlo(args) -> int:
     print(f"{size['cases']} cases in {size['chunks']} chunks, {size['case_steps']:.3g} "
           f"case-steps; results about {size['results_bytes'] / 2**20:.3g} MiB")  # fmt: skip
     t0 = time.perf_counter()
-    ds = hj.run_study(
-        study,
-        args.out,
-        chunk_size=args.chunk_size,
-        resume=args.resume,
-        force=args.force,
-        n_devices=args.devices,
-        progress=not args.no_progress,
-        gains=args.gains,
-        time_limit_s=None if args.yes else TIME_LIMIT_S,
-    )
-    if ds is None:  # not process 0 of a multi-host run
-        return 0
+    if args.scheduler is not None or args.cluster is not None:
+        if args.devices is not None:
+            raise ValueError("--devices is a worker's own on a cluster (its XLA_FLAGS)")
+        with hj.cluster_client(args.scheduler, args.cluster) as client:
+            hj.run_study_dask(study, args.out, client, chunk_size=args.chunk_size,
+                              resume=args.resume, force=args.force,
+                              progress=not args.no_progress, gains=args.gains)  # fmt: skip
+    else:
+        hj.run_study(
+            study,
+            args.out,
+            chunk_size=args.chunk_size,
+            resume=args.resume,
+            force=args.force,
+            n_devices=args.devices,
+            progress=not args.no_progress,
+            gains=args.gains,
+            time_limit_s=None if args.yes else TIME_LIMIT_S,
+        )
     print(f"{study.n_cases} cases in {args.out} ({time.perf_counter() - t0:.1f} s)")
     table, paths = hj.report(args.out, plots=not args.no_plots)
     print(table)
@@ -236,7 +255,7 @@ def _cmd_bench(args) -> int:
     if Path(args.out).exists() and not args.force:
         raise ValueError(f"--out {args.out!r} exists; pass --force to overwrite it")
     env = dict(os.environ)
-    _split_host(env, args.devices)
+    hj.split_host_devices(env, args.devices)
     cmd = [sys.executable, str(suite), "--out", args.out]
     for flag in ("sizes", "sections", "duration", "repeats", "tuning_modes"):
         value = getattr(args, flag)
@@ -337,12 +356,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="gains JSON written by `hosmjax tune` (replaces the study's observer and "
         "controller gains; a resumed study needs the same file)",
     )
-    mc.add_argument(
-        "--distributed", action="store_true", help="jax.distributed.initialize() (auto-detect)"
-    )
-    mc.add_argument("--coordinator", default=None, help="HOST:PORT of process 0 (multi-host)")
-    mc.add_argument("--num-processes", type=int, default=None)
-    mc.add_argument("--process-id", type=int, default=None)
+    where = mc.add_mutually_exclusive_group()
+    where.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                       help="run the chunks as tasks of the Dask scheduler at ADDRESS "
+                       "(tcp://HOST:PORT; needs hosmjax[cluster] and a shared --out)")  # fmt: skip
+    where.add_argument("--cluster", default=None, metavar="local:N", type=_cluster_arg,
+                       help="run the chunks on a Dask LocalCluster of N worker processes")
     mc.set_defaults(func=_cmd_montecarlo)
 
     c = sub.add_parser("compare", help="run the same sampled cases through several designs")
@@ -366,7 +385,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--sizes", type=int, nargs="+", default=None, help="batch sizes N")
     b.add_argument(
         "--sections", nargs="+", default=None,
-        choices=("loop", "stages", "lie", "tuning", "numpy"), help="default: all",
+        choices=("loop", "montecarlo", "stages", "lie", "tuning", "numpy"), help="default: all",
     )  # fmt: skip
     b.add_argument("--duration", type=float, default=None, help="simulated seconds per run")
     b.add_argument("--repeats", type=int, default=None)
@@ -383,16 +402,6 @@ def build_parser() -> argparse.ArgumentParser:
     for command in sub.choices.values():  # every help text shows its default
         command.formatter_class = _DefaultsFormatter
     return p
-
-
-def _split_host(env, n: int | None = None) -> None:
-    """One XLA host device per core (or `n`) in the environment `env`, unless its XLA_FLAGS
-    set the count already; JAX reads it when its backend starts."""
-    if "xla_force_host_platform_device_count" not in env.get("XLA_FLAGS", ""):
-        n = n or os.cpu_count() or 1
-        env["XLA_FLAGS"] = (
-            env.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={n}"
-        ).strip()
 
 
 def _enable_x64() -> None:
@@ -424,7 +433,7 @@ def main(argv: list[str] | None = None) -> int:
     if argv is None and args.command == "tune":
         # a command-line process, before JAX's backend starts: the tuning batches are laid
         # out over every core (`shard_cases`)
-        _split_host(os.environ)
+        hj.split_host_devices()
     _enable_x64()
     try:
         return args.func(args)

@@ -289,8 +289,8 @@ class FeedbackLinearization(AbstractController):
       which $\Delta$ counts as singular (default 0.01, about 89.4 deg).
     """
 
-    gains: ControllerGains = ControllerGains()
-    state: AbstractInnerState = ReconstructedState()
+    gains: ControllerGains = eqx.field(default_factory=ControllerGains)
+    state: AbstractInnerState = eqx.field(default_factory=ReconstructedState)
     compensate_disturbance: bool = eqx.field(default=True, static=True)
     zeta_min: Float[Array, ""] = eqx.field(default=0.1, converter=jnp.asarray)
     cos_min: Float[Array, ""] = eqx.field(default=0.01, converter=jnp.asarray)

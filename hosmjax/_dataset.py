@@ -152,10 +152,11 @@ def trajectory_dataset(
 
 def write_dataset(ds: xr.Dataset, path: str | os.PathLike) -> Path:
     """Write `ds` as netCDF (h5netcdf engine) atomically: a partial file never replaces a
-    finished one."""
+    finished one, and two processes writing the same file (a task run twice on a cluster)
+    each write their own partial file, so the one that stays is whole."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".partial")
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.partial")
     ds.to_netcdf(tmp, engine="h5netcdf")
     os.replace(tmp, path)
     return path

@@ -26,26 +26,12 @@ case with the observer and controller gains of a gains file written by ``hosmjax
 ``OUT/gains.json`` (itself a gains file) and in the datasets' attributes ``gains`` (the
 values, JSON) and ``gains_source``; a study resumes only with the gains it started with.
 
-Several hosts (a cluster). Start one process per host (or per device group) with the same
-arguments and a shared output directory, e.g. under SLURM::
-
-    srun -N 4 python -c "import jax; jax.distributed.initialize(); \
-        from hosmjax._cli import main; main()" \
-        montecarlo sweeps/turbulence.toml --out shared_dir/run
-
-`jax.distributed.initialize()` auto-detects the coordinator, process count and id on
-SLURM / Open MPI / Kubernetes (or takes them as arguments); it must run before
-``import hosmjax``, whose module-level defaults start the XLA backend (so the CLI's
-``--distributed`` / ``--coordinator`` flags only work where the package was not imported
-first, and otherwise fail with this hint). The chunks of the full plan are dealt round-robin,
-chunk $c$ to process $c \bmod N$; each process runs its chunks on its local devices and
-writes their files; process 0 then waits for every chunk file and writes the merged
-results. As chunk files are named by their case range, a study may be resumed with a
-different number of hosts or devices. Clear a directory before a multi-host run instead of
-passing ``--force`` (process 0 would delete files the others may already be reading).
+Several machines (a cluster). `run_study_dask` (``hosmjax montecarlo --scheduler ADDRESS``
+or ``--cluster local:N``) runs the same plan with every chunk a task of a Dask cluster, the
+output directory shared; its chunk files are these, so a study resumes either way.
 
 Reproducibility: inputs, status codes and failure times do not depend on the chunking, the
-devices or the hosts; the metrics are bitwise identical for the same per-device batch
+devices or the machines; the metrics are bitwise identical for the same per-device batch
 program and agree to about 1e-15 (relative) between differently sharded programs, which XLA
 compiles with different fusions.
 """
@@ -114,6 +100,7 @@ from ._simulation import (
     initial_state,
     wind_process,
 )
+from ._solvers import named_solver
 from ._status import STATUS_NAMES, Status
 from ._study import (
     BY_NAME,
@@ -279,13 +266,20 @@ def build_case(
     return loop, case
 
 
-def group_config(statics: dict) -> SimulationConfig:
-    """The `SimulationConfig` of a compiled group (logging at the metric decimation)."""
+def group_config(statics: dict, gradients: bool = False) -> SimulationConfig:
+    """The `SimulationConfig` of a compiled group (logging at the metric decimation). The
+    plant's solver is ``simulation.solver``; ``"auto"`` is `UnrolledRK4` for a forward study
+    and diffrax's stage loop (`RK4`) where gradients are taken (`gradients=True`): the
+    faster one of each (the README's performance section)."""
+    name = str(statics["simulation.solver"])
+    if name == "auto":
+        name = "rk4" if gradients else "unrolled_rk4"
     return SimulationConfig(
         dt=float(statics["simulation.dt"]),
         duration=float(statics["simulation.duration"]),
         log_every=int(statics["metrics.every"]),
         substeps=int(statics["simulation.substeps"]),
+        solver=named_solver(name),
     )
 
 
@@ -673,70 +667,15 @@ def prepare_output(
     return False
 
 
-def start_distributed(
-    coordinator: str | None = None,
-    num_processes: int | None = None,
-    process_id: int | None = None,
-) -> None:
-    """`jax.distributed.initialize` for a multi-host study (module docstring): auto-detected
-    without arguments, else the coordinator's ``HOST:PORT``, the number of processes and this
-    one's id. It must run before JAX starts its backend; ValueError says so otherwise."""
-    kw = {}
-    if coordinator:
-        kw = dict(coordinator_address=coordinator, num_processes=num_processes,
-                  process_id=process_id)  # fmt: skip
-    try:
-        jax.distributed.initialize(**kw)
-    except RuntimeError as exc:
-        raise ValueError(
-            f'{exc} JAX started its backend before jax.distributed.initialize(): launch '
-            f'with `python -c "import '
-            "jax; jax.distributed.initialize(); from hosmjax._cli import main; "
-            'main()" montecarlo ...` (see hosmjax._montecarlo)'
-        ) from None
-
-
 def local_device_count() -> int:
     """The number of devices JAX sees in this process (`run_study`'s `n_devices` range)."""
     return jax.local_device_count()
 
 
-def run_study(
-    study: Study | str | os.PathLike,
-    out: str | os.PathLike,
-    *,
-    chunk_size: int = 256,
-    resume: bool = False,
-    force: bool = False,
-    n_devices: int | None = None,
-    progress: bool = False,
-    wait_timeout: float = 24 * 3600.0,
-    gains=None,
-    time_limit_s: float | None = None,
-    design=None,
-    plant=None,
-) -> xr.Dataset | None:
-    """Run (or resume) a study into the directory `out`; returns the merged dataset (on
-    process 0; None on the other processes of a multi-host run).
-
-    `time_limit_s`: a guard on long studies. The time per case-step is calibrated on the
-    second chunk this call runs (the first one compiles); if the chunks left would take
-    longer than `time_limit_s`, ValueError says how long, after that chunk's file is
-    written (nothing finished is lost: resume without the limit to go on).
-
-    Chunks of `chunk_size` cases are sharded over `n_devices` local devices (default all);
-    under `jax.distributed`, chunk $c$ of the plan goes to process $c \\bmod N$.
-
-    `gains` (a gains file written by `hosmjax tune` / `save_gains`, a `TunableGains` or its
-    dict; None: the study's own) sets the observer's $\\gamma$, $\\alpha$ and filter time
-    constant and the controller's gains of every case, in place of the study's
-    `GAIN_QUANTITIES` (which must then not vary). The record is kept as ``OUT/gains.json``
-    and in the dataset's attributes (``gains``, ``gains_source``); resuming a study with
-    other gains than it started with raises ValueError.
-
-    `design` and `plant` (see `run_cases`) run every case through a design or a true plant
-    of one's own. The chunk files do not record them: resume a study with the design and
-    plant it started with."""
+def study_and_gains(study, gains, chunk_size: int) -> tuple[Study, dict | None]:
+    """The arguments a study run checks first: the `Study` (loaded from a path), the gains
+    record of `gains` (ValueError if the study varies what the gains file sets) and the
+    chunk size (>= 1)."""
     if not isinstance(study, Study):
         study = load_study(study)
     record = gains_record(gains)
@@ -749,6 +688,44 @@ def run_study(
             )
     if chunk_size < 1:
         raise ValueError(f"chunk_size must be >= 1; got {chunk_size}")
+    return study, record
+
+
+def run_study(
+    study: Study | str | os.PathLike,
+    out: str | os.PathLike,
+    *,
+    chunk_size: int = 256,
+    resume: bool = False,
+    force: bool = False,
+    n_devices: int | None = None,
+    progress: bool = False,
+    gains=None,
+    time_limit_s: float | None = None,
+    design=None,
+    plant=None,
+) -> xr.Dataset:
+    """Run (or resume) a study into the directory `out`; returns the merged dataset.
+
+    `time_limit_s`: a guard on long studies. The time per case-step is calibrated on the
+    second chunk this call runs (the first one compiles); if the chunks left would take
+    longer than `time_limit_s`, ValueError says how long, after that chunk's file is
+    written (nothing finished is lost: resume without the limit to go on).
+
+    Chunks of `chunk_size` cases are sharded over `n_devices` local devices (default all);
+    `run_study_dask` runs them on a cluster.
+
+    `gains` (a gains file written by `hosmjax tune` / `save_gains`, a `TunableGains` or its
+    dict; None: the study's own) sets the observer's $\\gamma$, $\\alpha$ and filter time
+    constant and the controller's gains of every case, in place of the study's
+    `GAIN_QUANTITIES` (which must then not vary). The record is kept as ``OUT/gains.json``
+    and in the dataset's attributes (``gains``, ``gains_source``); resuming a study with
+    other gains than it started with raises ValueError.
+
+    `design` and `plant` (see `run_cases`) run every case through a design or a true plant
+    of one's own. The chunk files do not record them: resume a study with the design and
+    plant it started with."""
+    study, record = study_and_gains(study, gains, chunk_size)
     out = Path(out)
     n_devices = jax.local_device_count() if n_devices is None else int(n_devices)
     if not 1 <= n_devices <= jax.local_device_count():
@@ -757,40 +734,25 @@ def run_study(
             f"got {n_devices}. On a CPU, more host devices come from starting Python with "
             "XLA_FLAGS=--xla_force_host_platform_device_count=K"
         )
-    pid, nproc = jax.process_index(), jax.process_count()
-    if pid == 0:
-        finished = prepare_output(out, study, resume, force, record)
-    else:
-        _wait_for(lambda: (out / "study.toml").exists(), wait_timeout)
-        check_gains(out, read_gains_record(out), record)
-        finished = (out / "results.nc").exists()
-    if finished:
-        return read_results(out) if pid == 0 else None
+    if prepare_output(out, study, resume, force, record):
+        return read_results(out)
     # the recorded values (the same as `record` up to the last bit): every chunk of a study,
     # resumed or not, runs with the same numbers
     record = read_gains_record(out)
     chunk_dir = out / "chunks"
     done = _done_ranges(chunk_dir)
     plan = plan_chunks(study, chunk_size)
-    mine = [r for c, r in enumerate(plan) if c % nproc == pid]
-    todo = [m for a, b in mine for m in _missing(a, b, done)]
-    n_done_mine = sum(b - a for a, b in mine) - sum(b - a for a, b in todo)
-    bar = _progress(progress and pid == 0, sum(b - a for a, b in mine), n_done_mine)
+    todo = [m for a, b in plan for m in _missing(a, b, done)]
+    total = sum(b - a for a, b in plan)
+    bar = _progress(progress, total, total - sum(b - a for a, b in todo))
     steps = [group_config(g).n_steps for g in study.groups()]  # per case of each group
     case_steps = lambda a, b: (b - a) * steps[a // study.cases_per_group]  # noqa: E731
     for c, (a, b) in enumerate(todo):
         t_chunk = time.perf_counter()
         if bar is not None and (c == 0 or a % study.cases_per_group == 0):
             bar.set_postfix_str("compiling the chunk program")  # a new compiled group
-        idx = np.arange(a, b)
-        inputs, metrics, trace = run_cases(study, idx, chunk_size, n_devices, gains=record,
-                                           design=design, plant=plant)  # fmt: skip
-        if a < study.log_cases:
-            k = min(b, study.log_cases) - a
-            tds = trace_dataset(study, idx[:k], trace[:k], gains=record)
-            write_dataset(tds, chunk_dir / f"traces_{a:08d}_{b:08d}.nc")
-        cds = chunk_dataset(study, idx, inputs, metrics, gains=record)
-        write_dataset(cds, chunk_dir / f"cases_{a:08d}_{b:08d}.nc")
+        run_chunk(study, out, a, b, chunk_size, n_devices, gains=record, design=design,
+                  plant=plant)  # fmt: skip
         if bar is not None:
             bar.set_postfix_str("")
             bar.update(b - a)
@@ -808,10 +770,41 @@ def run_study(
                 )
     if bar is not None:
         bar.close()
-    if pid != 0:
-        return None
-    _wait_for(lambda: not _uncovered(study, _done_ranges(chunk_dir)), wait_timeout)
     return merge_chunks(out)
+
+
+def run_chunk(
+    study: Study,
+    out: str | os.PathLike,
+    start: int,
+    stop: int,
+    chunk_size: int,
+    n_devices: int = 1,
+    *,
+    gains: dict | None = None,
+    design=None,
+    plant=None,
+) -> bool:
+    """Simulate the cases `[start, stop)` of `study` (one chunk of `plan_chunks`) and write
+    their chunk files into ``OUT/chunks`` (the traces of the logged cases first, then the
+    cases' file, which marks the chunk done), each atomically. A chunk whose cases' file is
+    already there is not computed again, and a traces file that is there is kept: returns
+    False for such a chunk, True for one computed here. `gains`: the study directory's gains
+    record (`read_gains_record`)."""
+    chunk_dir = Path(out) / "chunks"
+    name = f"{start:08d}_{stop:08d}.nc"
+    if (chunk_dir / f"cases_{name}").exists():
+        return False
+    idx = np.arange(start, stop)
+    inputs, metrics, trace = run_cases(study, idx, chunk_size, n_devices, gains=gains,
+                                       design=design, plant=plant)  # fmt: skip
+    if start < study.log_cases and not (chunk_dir / f"traces_{name}").exists():
+        k = min(stop, study.log_cases) - start
+        write_dataset(trace_dataset(study, idx[:k], trace[:k], gains=gains),
+                      chunk_dir / f"traces_{name}")  # fmt: skip
+    write_dataset(chunk_dataset(study, idx, inputs, metrics, gains=gains),
+                  chunk_dir / f"cases_{name}")  # fmt: skip
+    return True
 
 
 def _duration(seconds: float) -> str:
@@ -828,18 +821,6 @@ def _progress(enabled: bool, total: int, initial: int):
     from tqdm import tqdm
 
     return tqdm(total=total, initial=initial, unit="case", dynamic_ncols=True, smoothing=0.1)
-
-
-def _wait_for(cond, timeout: float, poll: float = 0.5) -> None:
-    t0 = time.monotonic()
-    while not cond():
-        if time.monotonic() - t0 > timeout:
-            raise TimeoutError("timed out waiting for the other processes' chunk files")
-        time.sleep(poll)
-
-
-def _uncovered(study: Study, done) -> list[tuple[int, int]]:
-    return _missing(0, study.n_cases, done)
 
 
 def _open_all(paths) -> list[xr.Dataset]:

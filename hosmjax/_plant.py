@@ -164,7 +164,7 @@ class Quadrotor(AbstractPlant):
     are those of the array form up to rounding.
     """
 
-    params: QuadrotorParams = QuadrotorParams()
+    params: QuadrotorParams = eqx.field(default_factory=QuadrotorParams)
     tilt_limit: Float[Array, "*batch"] = eqx.field(default=1.4, converter=jnp.asarray)
 
     state_names: ClassVar[tuple[str, ...]] = STATE_NAMES

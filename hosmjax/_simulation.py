@@ -68,10 +68,10 @@ class ClosedLoop(eqx.Module):
     - `divergence_bound` [m] $> 0$: tracking error beyond it fails the case (default 100).
     """
 
-    nominal: QuadrotorParams = QuadrotorParams()
-    controller: AbstractController = FeedbackLinearization()
-    observer: AbstractDerivativeSource = HOSMObserver()
-    reference: AbstractReference = SmoothReference()
+    nominal: QuadrotorParams = eqx.field(default_factory=QuadrotorParams)
+    controller: AbstractController = eqx.field(default_factory=FeedbackLinearization)
+    observer: AbstractDerivativeSource = eqx.field(default_factory=HOSMObserver)
+    reference: AbstractReference = eqx.field(default_factory=SmoothReference)
     divergence_bound: Float[Array, ""] = eqx.field(default=100.0, converter=jnp.asarray)
 
     def __check_init__(self):
@@ -108,9 +108,9 @@ class Case(eqx.Module):
     - `key`: PRNG key (`jax.random.PRNGKey`) for the noise and the turbulence.
     """
 
-    plant: AbstractPlant = Quadrotor()
+    plant: AbstractPlant = eqx.field(default_factory=Quadrotor)
     x0: Float[Array, " n"] = eqx.field(default=None)
-    disturbance: AbstractDisturbance = NoDisturbance()
+    disturbance: AbstractDisturbance = eqx.field(default_factory=NoDisturbance)
     observer_offset: Float[Array, "3 4"] = eqx.field(
         default=0.0, converter=lambda v: jnp.broadcast_to(jnp.asarray(v, jnp.float64), (3, 4))
     )
@@ -156,8 +156,9 @@ class SimulationConfig(eqx.Module):
     - `solver`: a diffrax solver for the plant over each period (default
       `RK4(scan_kind="bounded")`: its stage loop is differentiable in forward and reverse
       mode, and costs no more than the other kinds in the loop). `UnrolledRK4()` takes
-      the same steps to rounding with its stages written out: faster forward, slower in
-      reverse mode (see the benchmark's documentation).
+      the same steps to rounding with its stages written out: faster forward (the Monte
+      Carlo engine's default, a study's ``simulation.solver = "auto"``), slower in reverse
+      mode; `named_solver` gives either by its study name.
     - `substeps` $\ge 1$: plant steps per control period (default 1).
     """
 

@@ -30,7 +30,9 @@ import jax.tree_util as jtu
 import numpy as np
 from diffrax import RESULTS
 
-__all__ = ["AbstractUnrolledERK", "RK4", "UnrolledRK4"]
+from ._validation import check_choice
+
+__all__ = ["AbstractUnrolledERK", "RK4", "SOLVERS", "UnrolledRK4", "named_solver"]
 
 
 _rk4_tableau = diffrax.ButcherTableau(
@@ -120,10 +122,23 @@ class AbstractUnrolledERK(diffrax.AbstractSolver):
 
 class UnrolledRK4(AbstractUnrolledERK):
     """The classical fourth-order Runge-Kutta method (the tableau of `RK4`) with its four
-    stages unrolled: the plant's default solver."""
+    stages unrolled: the faster one forward (the Monte Carlo engine's by default), the slower
+    one in reverse mode. Its two stages at $t_0 + h/2$ evaluate a disturbance that depends on
+    time only at the same time, which XLA computes once."""
 
     tableau: ClassVar[diffrax.ButcherTableau] = _rk4_tableau
 
     def order(self, terms):
         del terms
         return 4
+
+
+SOLVERS: dict[str, type] = {"rk4": RK4, "unrolled_rk4": UnrolledRK4}
+"""The plant solvers a study names (``simulation.solver``): diffrax's stage loop over the
+tableau (`RK4(scan_kind="bounded")`) and the same tableau unrolled (`UnrolledRK4`)."""
+
+
+def named_solver(name: str) -> diffrax.AbstractSolver:
+    """The solver of `SOLVERS` named `name`; ValueError naming the allowed names otherwise."""
+    check_choice("simulation.solver", name, SOLVERS)
+    return RK4(scan_kind="bounded") if name == "rk4" else SOLVERS[name]()

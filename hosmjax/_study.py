@@ -26,7 +26,9 @@ the same whatever the chunking, the number of devices or hosts, or a restart.
 Tables and keys (see `QUANTITIES` for shapes, defaults and ranges)::
 
     [study]        name, description, cases, seed, scenario ("a"|"b"|"c"), log_cases
-    [simulation]   dt, duration, substeps                                     (static)
+    [simulation]   dt, duration, substeps, solver ("auto"|"rk4"|"unrolled_rk4";
+                   "auto": unrolled in a Monte Carlo study, diffrax's stage loop where
+                   a tuning study takes gradients)                            (static)
     [loop]         discretization, derivative_source ("observer"|"true"|
                    "finite_difference"|"high_gain"|"extended_state"), inner_state,
                    compensate_disturbance                                     (static)
@@ -63,6 +65,7 @@ import numpy as np
 
 from ._disturbances import PAPER_SWITCH_TIMES
 from ._scenarios import DERIVATIVE_SOURCES, INNER_STATES, PAPER_DEFAULTS, SCENARIOS
+from ._solvers import SOLVERS
 from ._turbulence import FT as _FT
 from ._turbulence import MAX_ALTITUDE_FT, w20_speed
 from ._validation import inside, interval_text
@@ -187,6 +190,8 @@ QUANTITIES: tuple[Quantity, ...] = (
              units="s", **_POS),
     Quantity("loop.eso_bandwidth", 40.0, shape=(2,), dims=("lipschitz_axis",),
              units="rad/s", **_POS),
+    Quantity("simulation.solver", "auto", kind="choice", static=True,
+             choices=("auto", *SOLVERS)),
 )  # fmt: skip
 QUANTITY_INDEX = {q.name: i for i, q in enumerate(QUANTITIES)}
 BY_NAME = {q.name: q for q in QUANTITIES}

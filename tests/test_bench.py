@@ -14,7 +14,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def test_bench_quick_writes_the_table(tmp_path):
     out = tmp_path / "suite.json"
     cmd = [sys.executable, "-m", "hosmjax", "bench", "--quick", "--out", str(out),
-           "--sections", "loop", "lie", "numpy"]  # fmt: skip
+           "--sections", "loop", "lie", "numpy", "montecarlo"]  # fmt: skip
     res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, check=False)
     assert res.returncode == 0, res.stderr[-2000:]
     data = json.loads(out.read_text())
@@ -28,6 +28,10 @@ def test_bench_quick_writes_the_table(tmp_path):
         (b, n) for b in ("diffrax RK4, trivial field", "plant step alone") for n in (1, 64)
     }
     assert all(r["case_steps_per_s"] > 0 for r in data["bounds"])
+    assert {r["solver"] for r in data["montecarlo"]} == {"rk4", "unrolled_rk4"}
+    assert all(r["steady_case_steps_per_s"] > 0 for r in data["montecarlo"])
+    assert data["roofline"]["flops_per_case_step"] > 1000  # the loop step's work, not a stub
+    assert data["roofline"]["kernels_per_step"] > 10
     assert {r["n_cases"] for r in data["loop_vs_bound"]} == {1, 64}
 
 

@@ -4,7 +4,6 @@ reproducibility across chunk sizes / device counts / a SIGKILL + resume / two pr
 import json
 import os
 import shutil
-import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -26,6 +25,7 @@ from hosmjax import (
     summary_table,
 )
 from hosmjax._cli import main
+from hosmjax._montecarlo import group_config
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -170,7 +170,8 @@ def _check_against_trajectory(ds, study, idx, gains=None):
     loops = [p[0] if gains is None else gains.apply(p[0]) for p in pairs]
     loops = hj.stack_cases(loops)
     cases = hj.stack_cases([p[1] for p in pairs])
-    cfg = hj.SimulationConfig(dt=0.01, duration=2.0, log_every=1)
+    solver = group_config(statics).solver  # the study's plant solver
+    cfg = hj.SimulationConfig(dt=0.01, duration=2.0, log_every=1, solver=solver)
     res = hj.simulate_batch(loops, cases, cfg, batch_loop=True)
     tr = eqx.filter(res.trajectory, eqx.is_array)
     for j, i in enumerate(idx):
@@ -348,42 +349,20 @@ def test_report_table_and_plots(reference, capsys):
     assert all(Path(p).exists() for p in paths)
 
 
-# jax.distributed must be initialised before `import hosmjax` creates its first arrays.
-LAUNCHER = """
-import sys, jax
-jax.distributed.initialize("127.0.0.1:{port}", num_processes=2, process_id={i})
-from hosmjax._cli import main
-sys.exit(main(sys.argv[1:]))
-"""
-
-
-def _free_port():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-@pytest.mark.slow
-def test_two_processes_jax_distributed(reference, tmp_path):
+def test_command_line_on_a_local_dask_cluster(reference, tmp_path):
+    """`hosmjax montecarlo --cluster local:2`: the chunks run as tasks of two Dask worker
+    processes and the merged dataset is the single-process one."""
+    pytest.importorskip("distributed")
     _, ref = reference
     (tmp_path / "study.toml").write_text(STUDY)
-    out = tmp_path / "dist"
-    port = _free_port()
-    procs = [
-        subprocess.Popen(
-            [sys.executable, "-c", LAUNCHER.format(port=port, i=i), "montecarlo",
-             str(tmp_path / "study.toml"), "--out", str(out), "--chunk-size", str(CHUNK),
-             "--no-progress", "--no-plots"],  # fmt: skip
-            env=_env(tmp_path),
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-        )
-        for i in range(2)
-    ]
-    for p in procs:
-        _, err = p.communicate(timeout=600)
-        assert p.returncode == 0, err.decode()[-2000:]
-    xr.testing.assert_identical(read_results(out), ref)
+    out = tmp_path / "dask"
+    cmd = [sys.executable, "-m", "hosmjax", "montecarlo", str(tmp_path / "study.toml"),
+           "--out", str(out), "--chunk-size", str(CHUNK), "--cluster", "local:2",
+           "--no-progress", "--no-plots"]  # fmt: skip
+    p = subprocess.run(cmd, env=_env(tmp_path), capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-2000:]
+    xr.testing.assert_identical(read_results(out).drop_attrs(), ref.drop_attrs())
+    assert (out / "jax_cache").is_dir()  # the workers' persistent compilation cache
 
 
 def test_study_size_counts_what_the_run_produces(reference, study):
@@ -392,7 +371,7 @@ def test_study_size_counts_what_the_run_produces(reference, study):
     labels it does not count)."""
     out, ds = reference
     size = hj.study_size(study, CHUNK)
-    from hosmjax._montecarlo import group_config, plan_chunks
+    from hosmjax._montecarlo import plan_chunks
 
     assert size["cases"] == ds.sizes["case"] == study.n_cases
     assert size["chunks"] == len(plan_chunks(study, CHUNK))

@@ -34,3 +34,25 @@ def test_import_and_help_load_no_jax():
     p = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=False)
     assert p.returncode == 0, p.stderr[-2000:]
     assert "usage: hosmjax" in p.stdout
+
+
+def test_importing_every_module_creates_no_array():
+    """Loading every public name creates no JAX array (a default made at import, before the
+    caller switches on float64, would be float32 for good): the defaults are built when a
+    class is instantiated, so a case built after `jax_enable_x64` is float64 throughout."""
+    probe = (
+        "import warnings\n"
+        "warnings.simplefilter('error')\n"
+        "import hosmjax as hj\n"
+        "for name in hj.__all__:\n"
+        "    getattr(hj, name)\n"
+        "import jax\n"
+        "jax.config.update('jax_enable_x64', True)\n"
+        "case, loop = hj.Case(), hj.ClosedLoop()\n"
+        "leaves = jax.tree_util.tree_leaves((case, loop))\n"
+        "bad = [str(a.dtype) for a in leaves if a.dtype.kind == 'f' and a.dtype.itemsize != 8]\n"
+        "assert not bad, bad\n"
+        "assert case.plant.params.m.dtype == 'float64' and loop.nominal.m.dtype == 'float64'\n"
+    )
+    p = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=False)
+    assert p.returncode == 0, p.stderr[-3000:]

@@ -50,6 +50,7 @@ scenario = "b"
          "disturbance.turbulence.altitude"),
         ("[metrics]\nsettle_time = 100.0\n", "metrics.settle_time"),
         ("[loop]\ntilt_limit = 2.0\n", "loop.tilt_limit"),
+        ("[simulation]\nsolver = 'euler'\n", "simulation.solver"),
         ("[controller]\nposition_pole = {grid = [5.0, 0.0]}\n", "controller.position_pole"),
     ],
 )  # fmt: skip
@@ -179,3 +180,80 @@ def test_load_study_names_the_file(tmp_path):
     empty.write_text("")
     with pytest.raises(ValueError, match=r"empty.toml: the study file has no \[study\]"):
         load_study(empty)
+
+
+# The quantities in their order up to the last release of the list: a quantity's position is
+# the index of its random stream (`fold_in`), so this order is part of every study's cases.
+PINNED_ORDER = (
+    "simulation.dt",
+    "simulation.duration",
+    "simulation.substeps",
+    "loop.discretization",
+    "loop.derivative_source",
+    "loop.inner_state",
+    "loop.compensate_disturbance",
+    "loop.filter_time_constant",
+    "loop.lipschitz",
+    "loop.tilt_limit",
+    "loop.divergence_bound",
+    "controller.position_pole",
+    "controller.yaw_pole",
+    "plant.m",
+    "plant.Ix",
+    "plant.Iy",
+    "plant.Iz",
+    "plant.d",
+    "plant.C",
+    "nominal.m",
+    "nominal.Ix",
+    "nominal.Iy",
+    "nominal.Iz",
+    "nominal.d",
+    "nominal.C",
+    "disturbance.sinusoid.amplitude",
+    "disturbance.sinusoid.frequency",
+    "disturbance.sinusoid.phase",
+    "disturbance.sinusoid.switch_time",
+    "disturbance.sinusoid.reading",
+    "disturbance.constant.value",
+    "disturbance.step.value",
+    "disturbance.step.time",
+    "disturbance.drag.rho",
+    "disturbance.drag.coefficients",
+    "disturbance.drag.mean_wind",
+    "disturbance.turbulence.intensity",
+    "disturbance.turbulence.airspeed",
+    "disturbance.turbulence.altitude",
+    "noise.std",
+    "initial.x0",
+    "initial.y0",
+    "initial.z0",
+    "initial.psi",
+    "initial.observer_offset",
+    "initial.yaw_offset",
+    "initial.estimate_scale",
+    "metrics.settle_time",
+    "metrics.settling_band",
+    "metrics.every",
+    "loop.high_gain_epsilon",
+    "loop.eso_bandwidth",
+)
+
+
+def test_quantity_order_is_append_only():
+    """New quantities are appended: inserting one would move every later quantity to another
+    random stream and resample every study with the same seed."""
+    assert tuple(q.name for q in hj.QUANTITIES[: len(PINNED_ORDER)]) == PINNED_ORDER
+
+
+def test_plant_solver_auto_is_unrolled_forward_and_the_stage_loop_for_gradients():
+    """`simulation.solver = "auto"` steps a Monte Carlo study with `UnrolledRK4` and a tuning
+    study's gradients with diffrax's stage loop; a named solver is taken as it is."""
+    from hosmjax._montecarlo import group_config
+
+    statics = parse_study(BASE).groups()[0]
+    assert statics["simulation.solver"] == "auto"
+    assert isinstance(group_config(statics).solver, hj.UnrolledRK4)
+    assert group_config(statics, gradients=True).solver == hj.RK4(scan_kind="bounded")
+    named = parse_study(BASE + "[simulation]\nsolver = 'rk4'\n").groups()[0]
+    assert group_config(named).solver == hj.RK4(scan_kind="bounded")

@@ -17,6 +17,10 @@ Sections (each measured in this process, float64):
    forward pass of the same batch, with compile times and XLA's memory estimates.
 5. `numpy`: the NumPy implementation of the same loop batched over cases
    (`numpy_loop.py`), the yardstick.
+6. `montecarlo`: the Monte Carlo engine's own steady throughput, a study taken end to end
+   with its metrics on, compilation excluded by differencing two horizons, for each plant
+   solver; and the roofline line of its step (flops and bytes per case-step from XLA's cost
+   analysis, achieved GFLOP/s per core, kernels per step; `bench_montecarlo.py`).
 
 On a CPU-only machine the host is split into one XLA device per core (set before JAX
 starts; `hosmjax bench` does it). Where JAX sees a GPU the loop section runs there too.
@@ -30,13 +34,9 @@ from __future__ import annotations
 import os
 import sys
 
-if "jax" not in sys.modules and "--xla_force_host_platform_device_count" not in os.environ.get(
-    "XLA_FLAGS", ""
-):
-    os.environ["XLA_FLAGS"] = (
-        os.environ.get("XLA_FLAGS", "")
-        + f" --xla_force_host_platform_device_count={os.cpu_count() or 1}"
-    ).strip()
+import hosmjax as hj  # noqa: E402  (loads no JAX)
+
+hj.split_host_devices()  # one XLA device per core, before JAX starts
 
 import argparse  # noqa: E402
 import dataclasses  # noqa: E402
@@ -51,8 +51,6 @@ import jax  # noqa: E402
 import jax.flatten_util  # noqa: E402
 import numpy as np  # noqa: E402
 from jax.sharding import Mesh, PartitionSpec  # noqa: E402
-
-import hosmjax as hj  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)  # hosmjax computes in float64
 
@@ -320,13 +318,15 @@ def _loop_vs_bound(loop_rows, bound_rows) -> list[dict]:
     return out
 
 
+SECTIONS = ("loop", "montecarlo", "stages", "lie", "tuning", "numpy")
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--sizes", type=int, nargs="+", default=[1, 64, 1024, 4096, 16384])
     p.add_argument("--duration", type=float, default=0.2, help="simulated seconds (dt = 1e-3)")
     p.add_argument("--repeats", type=int, default=3)
-    p.add_argument("--sections", nargs="+", default=["loop", "stages", "lie", "tuning", "numpy"],
-                   choices=["loop", "stages", "lie", "tuning", "numpy"])  # fmt: skip
+    p.add_argument("--sections", nargs="+", default=list(SECTIONS), choices=SECTIONS)
     p.add_argument(
         "--tuning-modes", nargs="+", default=["reverse", "forward"],
         choices=["forward", "reverse"], help="gradient modes of the tuning section",
@@ -361,6 +361,17 @@ def main(argv=None) -> int:
         if gpus:
             results["bounds_gpu"] = bench_bounds(a.sizes, a.duration, a.repeats, gpus, "gpu")
         results["loop_vs_bound"] = _loop_vs_bound(results["loop"], results["bounds"])
+    if "montecarlo" in a.sections:
+        import bench_montecarlo
+
+        n_mc = 256 if a.quick else 4096
+        horizons = (0.05, 0.1) if a.quick else (1.0, 5.0)
+        print(f"Monte Carlo engine, steady state ({horizons[1]:g} s minus {horizons[0]:g} s):",
+              flush=True)  # fmt: skip
+        rows = bench_montecarlo.measure(n_mc, list(hj.SOLVERS), horizons, a.repeats)
+        fast = max(rows, key=lambda r: r["steady_case_steps_per_s"])
+        results["montecarlo"] = rows
+        results["roofline"] = bench_montecarlo.roofline(n_mc, fast["steady_case_steps_per_s"])
     if "stages" in a.sections:
         print(f"stages (N = {n_stage}, one device):", flush=True)
         results["stages"] = bench_stage_breakdown(n_stage, 10 if a.quick else 50, a.repeats)
