@@ -133,7 +133,8 @@ def run_study_dask(
     options are `run_study`'s; `retries`: how often Dask reruns a task whose worker died;
     `compile_cache`: the workers' persistent compilation cache (default ``OUT/jax_cache``);
     `on_chunk`: None, or a function called on the client with each finished task's record
-    (`_chunk_task`'s dict) as it arrives. The chunk files do not record how they were
+    (`_chunk_task`'s dict) as it arrives. An exception on the client (Ctrl-C) cancels the
+    tasks not yet finished and propagates. The chunk files do not record how they were
     computed: a study started here resumes with `run_study` and the other way round."""
     _require_dask()
     study, record = study_and_gains(study, gains, chunk_size)
@@ -163,6 +164,11 @@ def run_study_dask(
                 on_chunk(row)
             if bar is not None:
                 bar.update(row["stop"] - row["start"])
+    except BaseException:
+        # an interrupted client (Ctrl-C, an error) takes its tasks back: what is finished is
+        # on disk, and a resumed study computes the rest
+        client.cancel(futures)
+        raise
     finally:
         if bar is not None:
             bar.close()

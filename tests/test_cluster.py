@@ -122,7 +122,29 @@ def test_a_worker_killed_mid_study_and_the_study_finishes(reference, tmp_path):
     assert len(computed) == len(set(computed))
 
 
-def test_cluster_spec_and_missing_study_checks():
+def test_an_interrupted_client_resumes_on_one_machine(reference, client, tmp_path):
+    """The client stops after two chunks (an exception in its loop, as Ctrl-C would): its
+    other tasks are cancelled, the chunk files on disk are the record, and `run_study`
+    resumes the study on one machine to the single-process dataset."""
+    out = tmp_path / "run"
+    seen = []
+
+    def stop_after_two(row):
+        seen.append(row)
+        if len(seen) == 2:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run_study_dask(hj.parse_study(STUDY), out, client, chunk_size=CHUNK,
+                       on_chunk=stop_after_two)  # fmt: skip
+    assert not (out / "results.nc").exists()
+    done_before = len(list((out / "chunks").glob("cases_*.nc")))
+    assert 2 <= done_before <= 6
+    ds = hj.run_study(hj.parse_study(STUDY), out, chunk_size=CHUNK, resume=True)
+    _same(ds, reference)
+
+
+def test_cluster_spec_checks():
     assert parse_cluster("local:3") == 3
     for bad in ("local", "local:0", "slurm:2", "local:x"):
         with pytest.raises(ValueError, match="--cluster must be local:N"):
