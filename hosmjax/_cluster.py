@@ -36,9 +36,8 @@ import xarray as xr
 from ._montecarlo import (
     _done_ranges,
     _missing,
-    _progress,
     merge_chunks,
-    plan_chunks,
+    pending_chunks,
     prepare_output,
     read_gains_record,
     read_results,
@@ -145,11 +144,7 @@ def run_study_dask(
         return read_results(out)
     record = read_gains_record(out)
     cache = str(out / COMPILE_CACHE if compile_cache is None else Path(compile_cache).resolve())
-    done = _done_ranges(out / "chunks")
-    plan = plan_chunks(study, chunk_size)
-    todo = [m for a, b in plan for m in _missing(a, b, done)]
-    total = sum(b - a for a, b in plan)
-    bar = _progress(progress, total, total - sum(b - a for a, b in todo))
+    todo, bar = pending_chunks(study, out, chunk_size, progress)
     run = uuid.uuid4().hex[:8]  # task keys of this call (a resumed study submits anew)
     futures = [
         client.submit(_chunk_task, study.text, str(out), a, b, chunk_size, record, cache,

@@ -739,12 +739,7 @@ def run_study(
     # the recorded values (the same as `record` up to the last bit): every chunk of a study,
     # resumed or not, runs with the same numbers
     record = read_gains_record(out)
-    chunk_dir = out / "chunks"
-    done = _done_ranges(chunk_dir)
-    plan = plan_chunks(study, chunk_size)
-    todo = [m for a, b in plan for m in _missing(a, b, done)]
-    total = sum(b - a for a, b in plan)
-    bar = _progress(progress, total, total - sum(b - a for a, b in todo))
+    todo, bar = pending_chunks(study, out, chunk_size, progress)
     steps = [group_config(g).n_steps for g in study.groups()]  # per case of each group
     case_steps = lambda a, b: (b - a) * steps[a // study.cases_per_group]  # noqa: E731
     for c, (a, b) in enumerate(todo):
@@ -771,6 +766,17 @@ def run_study(
     if bar is not None:
         bar.close()
     return merge_chunks(out)
+
+
+def pending_chunks(study: Study, out: Path, chunk_size: int, progress: bool):
+    """The case ranges of the plan (`plan_chunks`) that no chunk file in ``OUT/chunks``
+    covers yet, and a progress bar over the whole study started at the cases done (None
+    without `progress`)."""
+    done = _done_ranges(out / "chunks")
+    plan = plan_chunks(study, chunk_size)
+    todo = [m for a, b in plan for m in _missing(a, b, done)]
+    total = sum(b - a for a, b in plan)
+    return todo, _progress(progress, total, total - sum(b - a for a, b in todo))
 
 
 def run_chunk(

@@ -33,15 +33,11 @@ from ._model import QuadrotorParams
 from ._observer import HOSMObserver
 from ._plant import AbstractPlant, PlantArgs, Quadrotor, plant_step
 from ._references import AbstractReference, SmoothReference
-from ._solvers import RK4
+from ._solvers import SOLVERS
 from ._sources import AbstractDerivativeSource
 from ._status import Status
 from ._turbulence import DiscreteDryden, DrydenTurbulence
 from ._validation import check_range, require_x64
-
-
-def _default_solver() -> RK4:
-    return RK4(scan_kind="bounded")
 
 
 # --------------------------------------------------------------------------------------
@@ -165,7 +161,7 @@ class SimulationConfig(eqx.Module):
     dt: float = eqx.field(default=1e-3, static=True)
     duration: float = eqx.field(default=60.0, static=True)
     log_every: int = eqx.field(default=10, static=True)
-    solver: diffrax.AbstractSolver = eqx.field(default_factory=_default_solver, static=True)
+    solver: diffrax.AbstractSolver = eqx.field(default_factory=SOLVERS["rk4"], static=True)
     substeps: int = eqx.field(default=1, static=True)
 
     def __check_init__(self):

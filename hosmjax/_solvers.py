@@ -22,6 +22,7 @@ coefficient is skipped, not multiplied.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import ClassVar
 
 import diffrax
@@ -133,12 +134,20 @@ class UnrolledRK4(AbstractUnrolledERK):
         return 4
 
 
-SOLVERS: dict[str, type] = {"rk4": RK4, "unrolled_rk4": UnrolledRK4}
-"""The plant solvers a study names (``simulation.solver``): diffrax's stage loop over the
-tableau (`RK4(scan_kind="bounded")`) and the same tableau unrolled (`UnrolledRK4`)."""
+def _stage_loop_rk4() -> RK4:
+    return RK4(scan_kind="bounded")
+
+
+SOLVERS: dict[str, Callable[[], diffrax.AbstractSolver]] = {
+    "rk4": _stage_loop_rk4,
+    "unrolled_rk4": UnrolledRK4,
+}
+"""The plant solvers a study names (``simulation.solver``), each a function returning it:
+diffrax's stage loop over the tableau (`RK4(scan_kind="bounded")`, `SimulationConfig`'s
+default) and the same tableau unrolled (`UnrolledRK4`)."""
 
 
 def named_solver(name: str) -> diffrax.AbstractSolver:
     """The solver of `SOLVERS` named `name`; ValueError naming the allowed names otherwise."""
     check_choice("simulation.solver", name, SOLVERS)
-    return RK4(scan_kind="bounded") if name == "rk4" else SOLVERS[name]()
+    return SOLVERS[name]()

@@ -1196,9 +1196,7 @@ def study_batch(study, indices) -> tuple[ClosedLoop, Case, SimulationConfig]:
         inputs = sample_inputs(study, idx[groups == g])
         feed = {k: jnp.asarray(v) for k, v in inputs.items() if k != "grid_point"}
         lp, cs = jax.vmap(lambda s_, st=statics: build_case(study.terms, st, s_))(feed)
-        cfg = group_config(statics, gradients=True)
-        cfg = SimulationConfig(dt=cfg.dt, duration=cfg.duration, log_every=1,
-                               substeps=cfg.substeps, solver=cfg.solver)  # fmt: skip
+        cfg = dataclasses.replace(group_config(statics, gradients=True), log_every=1)
         if config is not None and cfg != config:
             raise ValueError("tuning: the study's groups differ in their simulation settings")
         config = cfg
