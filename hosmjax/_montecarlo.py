@@ -845,7 +845,8 @@ def _open_all(paths) -> list[xr.Dataset]:
 
 def merge_chunks(out: str | os.PathLike, partial: bool = False) -> xr.Dataset:
     """Merge the chunk files of `out` into ``results.nc`` (and ``traces.nc``), sorted by
-    case. With `partial`, merge what there is without writing (for reports of a running or
+    case, and remove the partial files that writers killed mid-write left in ``OUT/chunks``.
+    With `partial`, merge what there is without writing (for reports of a running or
     interrupted study)."""
     out = Path(out)
     chunk_dir = out / "chunks"
@@ -868,6 +869,9 @@ def merge_chunks(out: str | os.PathLike, partial: bool = False) -> xr.Dataset:
         tr = xr.concat(_open_all(traces), dim="case", join="outer").sortby("case")
         write_dataset(tr, out / "traces.nc")
     write_dataset(ds, out / "results.nc")
+    # every case is covered: a partial file left is a writer's that died before renaming it
+    for stale in chunk_dir.glob("*.partial"):
+        stale.unlink(missing_ok=True)
     return ds
 
 

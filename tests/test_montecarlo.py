@@ -315,6 +315,7 @@ def test_two_devices_other_chunk_size_killed_and_resumed(reference, tmp_path):
     )
     assert p.returncode == 0, p.stderr.decode()[-2000:]
     _assert_same_study(read_results(out), ref)
+    assert not list((out / "chunks").glob("*.partial"))  # the killed writer's, removed
 
 
 def _assert_same_study(ds, ref):
