@@ -444,6 +444,9 @@ def main(argv: list[str] | None = None) -> int:
         where = f"{exc.filename}: " if exc.filename else ""
         print(f"{name}: error: {where}{exc.strerror or exc}", file=sys.stderr)
         return 2
+    except ImportError as exc:  # an optional extra that is not installed (hosmjax[cluster])
+        print(f"{name}: error: {exc}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         hint = _RESUME_HINTS.get(args.command, "")
         print(f"\n{name}: interrupted" + (f"; {hint}" if hint else ""), file=sys.stderr)

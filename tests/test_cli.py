@@ -72,6 +72,15 @@ def test_os_errors_are_one_line_naming_the_file(tmp_path, capsys):
     _one_line_error(capsys, str(tmp_path))
 
 
+def test_a_cluster_run_without_dask_is_one_line(monkeypatch, tmp_path, capsys):
+    (tmp_path / "s.toml").write_text("[study]\ncases = 2\n")
+    monkeypatch.setattr("hosmjax._cluster.distributed", None)  # the extra not installed
+    argv = ["montecarlo", str(tmp_path / "s.toml"), "--out", str(tmp_path / "o"),
+            "--cluster", "local:2"]  # fmt: skip
+    assert cli_main(argv) == 2
+    _one_line_error(capsys, "pip install 'hosmjax[cluster]'")
+
+
 def test_interrupt_exits_130_with_how_to_go_on(monkeypatch, tmp_path, capsys):
     def interrupted(args):
         raise KeyboardInterrupt
