@@ -637,6 +637,17 @@ def _step_rule(step_size, max_backtracking, max_step_scale, direction=None):
     )  # fmt: skip
 
 
+def _on_host(tree):
+    """The arrays of `tree` in one canonical placement: uncommitted on the default device,
+    strongly typed. A program's outputs over a batch sharded across devices come back
+    replicated across them, and a weakly typed input is another signature: fed back into
+    the programs as they are, either would compile every program a second time (about a
+    minute of a tuning run's budget on two cores)."""
+    return jax.tree_util.tree_map(
+        lambda a: jnp.asarray(np.asarray(a)) if isinstance(a, jax.Array) else a, tree
+    )
+
+
 class _Evaluator:
     """Exact-loop evaluations of candidate designs (compiled once per batch shape) and the
     bookkeeping shared by the three methods: the training and validation batches, the best
@@ -650,7 +661,8 @@ class _Evaluator:
         self.finished = False  # a restored run that had already finished
         self.tuner = tuner
         self.template, self.frozen = eqx.partition(gains, mask)
-        self.flat0, self.unravel = jax.flatten_util.ravel_pytree(self.template)
+        flat0, self.unravel = jax.flatten_util.ravel_pytree(self.template)
+        self.flat0 = _on_host(flat0)
         self.train, self.valid = train, valid
         self.n_train = _n(train)
         self.callback = callback
@@ -669,8 +681,10 @@ class _Evaluator:
         return eqx.combine(self.unravel(jnp.asarray(v)), self.frozen)
 
     def run(self, program, *args):
-        """`program(tuner, template, frozen, *args)`, compiled once per shape."""
-        return _compiled(program)(self.tuner, self.template, self.frozen, *args)
+        """`program(tuner, template, frozen, *args)`, compiled once per shape; its arrays
+        come back in one placement (`_on_host`), so that feeding them back compiles nothing
+        new."""
+        return _on_host(_compiled(program)(self.tuner, self.template, self.frozen, *args))
 
     def exact(self, v, valid=False) -> float:
         cases = self.valid if valid else self.train
@@ -817,6 +831,7 @@ def tune_gradient(
         return ev.run(_estimate_program, v, key, w, cases, which, sigma, clip, margin, restore)
 
     def update(v, state, g, value, cases, inv):
+        value = _on_host(jnp.asarray(value, v.dtype))
         return ev.run(_update_program, opt, v, state, g, value, cases, inv)
 
     def case_values(v, cases):
@@ -828,11 +843,11 @@ def tune_gradient(
     if saved is None:
         v = ev.flat0
         with jax.numpy_dtype_promotion("standard"):
-            state = opt.init(v)
+            state = _on_host(opt.init(v))
         j_cases, value = case_values(v, train)
         ev.sims += 1
         value = float(value)
-        inv = jnp.asarray(1.0 / value if np.isfinite(value) and value > 0 else 1.0)
+        inv = _on_host(jnp.asarray(1.0 / value if np.isfinite(value) and value > 0 else 1.0))
         ev.validate(v, value)
         ev.record(step=0, train=value, valid=ev.best[0], accepted=True)
         key = jax.random.PRNGKey(seed)
@@ -843,9 +858,9 @@ def tune_gradient(
         norm0 = None  # the first gradient's norm
         skip_first = 0  # iterations left before the FO gradient is tried again
         backoff = 1  # the next back-off after an explosion
-        w = aggregate_weights(j_cases, tuner.how, tuner.level)  # the cases' weights
+        w = _on_host(aggregate_weights(j_cases, tuner.how, tuner.level))  # cases' weights
     else:
-        saved = jax.tree_util.tree_map(jnp.asarray, saved)
+        saved = _on_host(jax.tree_util.tree_map(jnp.asarray, saved))
         v, state, value, inv, key, accepted, k, last, rejected, norm0, skip_first, backoff, w = (
             saved[n] for n in names
         )  # fmt: skip
@@ -916,13 +931,14 @@ def tune_gradient(
             v, value = v_new, new_value
             accepted += 1
             if tuner.how != "mean":  # the per-case values that weight the cases' gradients
-                w = aggregate_weights(case_values(v, train)[0], tuner.how, tuner.level)
+                w = _on_host(aggregate_weights(case_values(v, train)[0], tuner.how,
+                                               tuner.level))  # fmt: skip
                 ev.sims += 1
             if accepted % eval_every == 0:
                 row["valid"] = ev.validate(v, value)
         if float(lr) < min_step_scale:  # the line search's step has shrunk to nothing
             with jax.numpy_dtype_promotion("standard"):
-                state = opt.init(v)
+                state = _on_host(opt.init(v))
             row["restarted"] = True
         row["train"] = value
         ev.record(**row)

@@ -150,13 +150,35 @@ np.testing.assert_allclose(two, one, rtol=1e-13)
 g1, g2 = grad(flat, cases), grad(flat, sharded)
 for k in ("values", "rows", "chattering", "chattering_rows"):
     np.testing.assert_allclose(g2[k], g1[k], rtol=1e-10, atol=1e-14 * np.abs(g1[k]).max())
+
+# tuning over the sharded batch compiles each program once: the iterate, the optimiser's
+# state and the gradient coming back from a sharded program are fed back without a new
+# compilation (`jax_log_compiles` logs every compilation)
+import logging, re
+compiled = []
+class Log(logging.Handler):
+    def emit(self, record):
+        m = re.search(r"Finished XLA compilation of jit\\((\\w+)\\)", record.getMessage())
+        if m:
+            compiled.append(m.group(1))
+logging.getLogger("jax").addHandler(Log())
+jax.config.update("jax_log_compiles", True)
+marks = []
+_, history = hj.tune_gradient(tuner, hj.TunableGains.paper(), sharded, sharded, steps=3,
+                              callback=lambda row: marks.append(len(compiled)))
+assert [r["accepted"] for r in history[1:3]] == [True, True], history
+first = [n for n in compiled[: marks[1]] if n.endswith("_program")]
+assert {"_estimate_program", "_update_program", "_exact_program"} <= set(first), first
+again = [n for n in compiled[marks[1]:] if n.endswith("_program")]
+assert not again, again
 print("ok")
 """
 
 
 def test_sharded_batches_give_the_unsharded_objective_and_gradients(tmp_path):
     """Batches laid out over two host devices (`shard_cases`, what `tuning_problem` does)
-    give the exact objective and the per-case gradients of the same batch on one device."""
+    give the exact objective and the per-case gradients of the same batch on one device,
+    and tuning over them compiles each of its programs once."""
     import os
     import subprocess
     import sys
