@@ -1199,11 +1199,12 @@ def split_indices(study, n: int, offset: int = 0) -> np.ndarray:
     return np.concatenate([q * study.cases + offset + np.arange(per) for q in range(p)])
 
 
-def study_batch(study, indices) -> tuple[ClosedLoop, Case, SimulationConfig]:
+def study_batch(study, indices, plant=None) -> tuple[ClosedLoop, Case, SimulationConfig]:
     """The design, the stacked cases and the config of the cases `indices` of a Monte Carlo
     `study`. Cases of several compiled groups are joined when the groups differ only in what
     a case holds as data (the sinusoid reading); the design and the simulation settings must
-    be the same for every case."""
+    be the same for every case. `plant`: None, or a function `plant(quadrotor, inputs) ->
+    AbstractPlant` that replaces each case's true plant, as in `run_study`."""
     idx = np.asarray(indices, dtype=np.int64)
     groups = idx // study.cases_per_group
     loops, cases, config = [], [], None
@@ -1211,7 +1212,7 @@ def study_batch(study, indices) -> tuple[ClosedLoop, Case, SimulationConfig]:
         statics = study.groups()[int(g)]
         inputs = sample_inputs(study, idx[groups == g])
         feed = {k: jnp.asarray(v) for k, v in inputs.items() if k != "grid_point"}
-        lp, cs = jax.vmap(lambda s_, st=statics: build_case(study.terms, st, s_))(feed)
+        lp, cs = jax.vmap(lambda s_, st=statics: _case(study.terms, st, s_, plant))(feed)
         cfg = dataclasses.replace(group_config(statics, gradients=True), log_every=1)
         if config is not None and cfg != config:
             raise ValueError("tuning: the study's groups differ in their simulation settings")
@@ -1232,6 +1233,13 @@ def study_batch(study, indices) -> tuple[ClosedLoop, Case, SimulationConfig]:
     loop = eqx.combine(jax.tree_util.tree_map(lambda a: a[0], joined), static)
     case = jax.tree_util.tree_map(lambda *a: jnp.concatenate(a), *cases)
     return loop, case, config
+
+
+def _case(terms, statics, inputs, plant):
+    loop, case = build_case(terms, statics, inputs)
+    if plant is not None:
+        case = dataclasses.replace(case, plant=plant(case.plant, inputs))
+    return loop, case
 
 
 def held_out_table(
@@ -1311,23 +1319,27 @@ def _read_tuning_file(path) -> str:
         raise ValueError(f"the tuning file {path} is not UTF-8 text") from None
 
 
-def tuning_problem(path: str | Path, *, devices=None, **overrides) -> TuningProblem:
+def tuning_problem(path: str | Path, *, devices=None, plant=None,
+                   **overrides) -> TuningProblem:  # fmt: skip
     """Read a tuning file (options overridden by keyword, None leaving one as it is) and build
     its batches: training and validation cases from the study's seed, held-out cases from
     another seed, spread evenly over the study's grid points, each laid out over `devices`
-    (default: every local device; `shard_cases`)."""
+    (default: every local device; `shard_cases`). `plant`: None, or a function
+    `plant(quadrotor, inputs) -> AbstractPlant` of each case's sampled `Quadrotor` and
+    inputs, as in `run_study`: the designs are tuned on that true plant instead."""
     text = _read_tuning_file(path)
     opts, study = parse_tuning(text)
     for k, v in overrides.items():
         if v is not None:
             opts[k] = v
     n_tr, n_va, n_te = opts["train_cases"], opts["valid_cases"], opts["test_cases"]
-    base, train, config = study_batch(study, split_indices(study, n_tr))
-    _, valid, _ = study_batch(study, split_indices(study, n_va, offset=n_tr // study.n_points))
+    base, train, config = study_batch(study, split_indices(study, n_tr), plant)
+    _, valid, _ = study_batch(study, split_indices(study, n_va, offset=n_tr // study.n_points),
+                              plant)  # fmt: skip
     per_point = -(-n_te // study.n_points)
     test_study = dataclasses.replace(study, seed=study.seed + opts["test_seed_offset"],
                                      cases=max(study.cases, per_point))  # fmt: skip
-    _, test, _ = study_batch(test_study, split_indices(test_study, n_te))
+    _, test, _ = study_batch(test_study, split_indices(test_study, n_te), plant)
     if opts["settle"] >= config.duration:
         raise ValueError(f"tuning.settle ({opts['settle']:g} s) must be below the duration "
                          f"({config.duration:g} s)")  # fmt: skip
@@ -1471,18 +1483,19 @@ def prepare_tuning_output(path: str | Path, out: str | Path, resume: bool = Fals
 
 
 def run_tuning(path: str | Path, out: str | Path, *, progress: bool = True, resume: bool = False,
-               force: bool = False, **overrides) -> dict:  # fmt: skip
+               force: bool = False, plant=None, **overrides) -> dict:  # fmt: skip
     """The whole tuning study of a file: every method of `tuning.methods` (gradient, CMA-ES,
     random search) from the paper's gains for the same wall-time budget, then a held-out
     exact-loop comparison with the paper's gains on cases drawn with another seed. Writes the
     gains files, `tuning.json` (options, histories, held-out rows), `comparison.md` and the
     convergence plots (against wall time and simulations) to `out`, and every method's
     checkpoint as it goes (`run_methods`): `resume` continues an interrupted run
-    (`prepare_tuning_output`)."""
+    (`prepare_tuning_output`). `plant`: a true plant of one's own (`tuning_problem`); a
+    resumed run must be given the same one."""
     out = Path(out)
     prepare_tuning_output(path, out, resume, force, **overrides)
     t0 = time.perf_counter()
-    problem = tuning_problem(path, **overrides)
+    problem = tuning_problem(path, plant=plant, **overrides)
     setup_s = time.perf_counter() - t0
     result = run_methods(problem, progress=progress, out=out)
     summary = _summary(problem, result, setup_s, time.perf_counter() - t0)
@@ -1508,14 +1521,15 @@ def _summary(problem, result, setup_s, total_s) -> dict:
 
 
 def run_front(path: str | Path, out: str | Path, *, ratios=None, progress: bool = True,
-              resume: bool = False, force: bool = False, **overrides) -> dict:  # fmt: skip
+              resume: bool = False, force: bool = False, plant=None,
+              **overrides) -> dict:  # fmt: skip
     """The trade-off front: the tuning study at several chattering budgets (`ratios` times
     the paper's, default `tuning.front_ratios`), each in `out/ratio_R/`; plots held-out p95
     RMS tracking error against the chattering for the paper's gains and every method.
-    `resume` and `force` as in `run_tuning`."""
+    `resume`, `force` and `plant` as in `run_tuning`."""
     out = Path(out)
     prepare_tuning_output(path, out, resume, force, ratios=ratios, **overrides)
-    problem = tuning_problem(path, **overrides)
+    problem = tuning_problem(path, plant=plant, **overrides)
     ratios = list(ratios or problem.opts["front_ratios"])
     points = []
     for r in ratios:

@@ -123,6 +123,21 @@ def _reading(case):
     return case.split("-")[1]
 
 
+def _reading_title(case):
+    return READING_TITLE[_reading(case)]
+
+
+def _case_columns(ds, rows, height, title=_reading_title):
+    """A figure of `rows` rows and one column per case of `ds`, each row sharing its y axis:
+    every column titled `title(case)`, its bottom axes labelled with time."""
+    fig, axes = plt.subplots(rows, len(ds.case.values), figsize=(7, height), sharex=True,
+                             sharey="row", constrained_layout=True, squeeze=False)  # fmt: skip
+    for j, case in enumerate(ds.case.values):
+        axes[0, j].set_title(title(case))
+        axes[-1, j].set_xlabel("time [s]")
+    return fig, axes
+
+
 def fig03(ds):
     c = ds.sel(case="a-literal")
     t = c.time.values
@@ -153,12 +168,9 @@ def fig04(ds):
     t = ds.time.values
     s = _thin(t.size)
     err = np.abs(ds.estimate - ds.true_derivative)
-    fig, axes = plt.subplots(4, 2, figsize=(7, 7.5), sharex=True, sharey="row",
-                             constrained_layout=True)  # fmt: skip
+    fig, axes = _case_columns(ds, 4, 7.5, lambda case: "(a), measurement noise 1e-4 m, "
+                              "1e-4 rad" if "noisy" in case else "(a), noise-free")  # fmt: skip
     for j, case in enumerate(ds.case.values):
-        noisy = "noisy" in case
-        axes[0, j].set_title("(a), measurement noise 1e-4 m, 1e-4 rad" if noisy
-                             else "(a), noise-free")  # fmt: skip
         for i, o in enumerate(("x0", "y0", "z0", "psi")):
             ax = axes[i, j]
             orders = (0, 1) if o == "psi" else (0, 1, 2, 3)
@@ -170,8 +182,6 @@ def fig04(ds):
             if j == 0:
                 ax.set_ylabel(f"|error| of {OUT_LAB[o]} derivs\n[{OUT_UNIT[o]}/s$^k$]")
             ax.legend(ncols=4, loc="upper right", fontsize=6)
-    for ax in axes[-1]:
-        ax.set_xlabel("time [s]")
     fig.suptitle(CAPTIONS["fig04"] + r": $|\hat y^{(k)} - y^{(k)}|$ (log scale)")
     return fig
 
@@ -237,10 +247,8 @@ def fig08(ds):
 def fig09(ds):
     t = ds.time.values
     s = _thin(t.size)
-    fig, axes = plt.subplots(2, 2, figsize=(7, 4.2), sharex=True, sharey="row",
-                             constrained_layout=True)  # fmt: skip
+    fig, axes = _case_columns(ds, 2, 4.2)
     for j, case in enumerate(ds.case.values):
-        axes[0, j].set_title(READING_TITLE[_reading(case)])
         for i, o in enumerate(("x0", "y0", "z0")):
             axes[0, j].plot(t[s], ds.tracking_error.sel(case=case, output=o).values[s],
                             f"C{i}", label=f"$e_{{{o[0]}}}$")  # fmt: skip
@@ -249,7 +257,6 @@ def fig09(ds):
         for ts in (10, 20, 40):
             for ax in axes[:, j]:
                 ax.axvline(ts, color="0.5", lw=0.5, ls=":")
-        axes[1, j].set_xlabel("time [s]")
     axes[0, 0].set_ylabel("position error [m]")
     axes[1, 0].set_ylabel("yaw error [rad]")
     axes[0, 0].legend(loc="lower right", ncols=3)
@@ -266,10 +273,8 @@ def _clip_time(t) -> float:
 def _fig_forces(ds, name):
     t = ds.time.values
     clip = _clip_time(t)
-    fig, axes = plt.subplots(4, 2, figsize=(7, 6.5), sharex=True, sharey="row",
-                             constrained_layout=True)  # fmt: skip
+    fig, axes = _case_columns(ds, 4, 6.5)
     for j, case in enumerate(ds.case.values):
-        axes[0, j].set_title(READING_TITLE[_reading(case)])
         for i, r in enumerate(ds.rotor.values):
             ax = axes[i, j]
             f = ds.rotor_forces.sel(case=case, rotor=r).values
@@ -296,7 +301,6 @@ def _fig_forces(ds, name):
                               fontsize=5, pad=1)  # fmt: skip
                 ins.tick_params(labelsize=5)
                 ins.set_xticks([30.0, 30.25, 30.5])
-        axes[-1, j].set_xlabel("time [s]")
     fig.suptitle(CAPTIONS[name] + " (logged every 10 ms)\n"
                  f"y range: 0.5-99.5 % of t > {clip:g} s; the literal reading's switch transients\n"
                  "are clipped (their size is in the claims report)", fontsize=10)
@@ -315,10 +319,8 @@ def _fig_dist(ds, name):
     t = ds.time.values
     s = _thin(t.size)
     clip = _clip_time(t)
-    fig, axes = plt.subplots(4, 2, figsize=(7, 6.5), sharex=True, sharey="row",
-                             constrained_layout=True)  # fmt: skip
+    fig, axes = _case_columns(ds, 4, 6.5)
     for j, case in enumerate(ds.case.values):
-        axes[0, j].set_title(READING_TITLE[_reading(case)])
         for i, o in enumerate(ds.output.values):
             ax = axes[i, j]
             est = ds.disturbance_estimate.sel(case=case, output=o).values
@@ -336,7 +338,6 @@ def _fig_dist(ds, name):
                 ax.set_ylabel(rf"$\xi_{{{i + 1}}}$ ({OUT_LAB[o]}) [{DIST_UNIT[o]}]")
             if i == 0 and j == 0:
                 ax.legend(loc="lower left", fontsize=6)
-        axes[-1, j].set_xlabel("time [s]")
     fig.suptitle(
         CAPTIONS[name] + f" vs the lumped ground truth (y range clips the first {clip:g} s)"
     )

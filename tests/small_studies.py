@@ -1,5 +1,13 @@
-"""The small study files of the tests that run whole studies: 3-4 cases of 1 s at dt = 2 ms
-under scenario (b), the true mass sampled, no traces logged."""
+"""What the tests that run whole studies share: their small study files (3-4 cases of 1 s at
+dt = 2 ms under scenario (b), the true mass sampled, no traces logged) and a plant of one's
+own (`ActuatorLoss`)."""
+
+from typing import ClassVar
+
+import jax.numpy as jnp
+from jaxtyping import Array, Float, Int
+
+import hosmjax as hj
 
 
 def small_study(
@@ -41,3 +49,38 @@ m = {{dist = "normal", mean = 2.0, std = 0.1}}
     if estimate_scale is not None:
         text += f"\n[initial]\nestimate_scale = {estimate_scale}\n"
     return text
+
+
+class ActuatorLoss(hj.AbstractPlant):
+    """The paper's quadrotor whose torque inputs $u_2, u_3, u_4$ deliver only `efficiency`
+    of what is commanded (a partial actuator loss): a plant of one's own, by composition."""
+
+    inner: hj.Quadrotor
+    efficiency: Float[Array, ""]
+
+    state_names: ClassVar[tuple[str, ...]] = hj.Quadrotor.state_names
+
+    def _delivered(self, u):
+        e = self.efficiency
+        return u * jnp.stack([jnp.ones_like(e), e, e, e])
+
+    def vector_field(self, t, x, u, args):
+        return self.inner.vector_field(t, x, self._delivered(u), args)
+
+    def output(self, x):
+        return self.inner.output(x)
+
+    def failure(self, x) -> Int[Array, ""]:
+        return self.inner.failure(x)
+
+    def actuators(self, x, u):
+        return self.inner.actuators(x, self._delivered(u))
+
+    def tilt(self, x):
+        return self.inner.tilt(x)
+
+    def position_velocity(self, x):
+        return self.inner.position_velocity(x)
+
+    def default_state(self):
+        return self.inner.default_state()

@@ -1,17 +1,17 @@
 """The plant interface (`hosmjax._plant`): the paper's quadrotor against the model's own
 functions and closed forms, its failure checks per case, its shapes under jaxtyping, and a
-plant of one's own (written here) through the loop and the Monte Carlo engine."""
+plant of one's own (`small_studies.ActuatorLoss`) through the loop and the Monte Carlo
+engine."""
 
 import dataclasses
-from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from beartype import beartype
-from jaxtyping import Array, Float, Int, jaxtyped
-from small_studies import small_study
+from jaxtyping import jaxtyped
+from small_studies import ActuatorLoss, small_study
 
 import hosmjax as hj
 
@@ -108,41 +108,6 @@ def test_quadrotor_shapes_are_checked():
     checked = jaxtyped(typechecker=beartype)(hj.Quadrotor.output)
     with pytest.raises(Exception, match="14"):
         checked(plant, jnp.zeros(13))
-
-
-class ActuatorLoss(hj.AbstractPlant):
-    """The paper's quadrotor whose torque inputs $u_2, u_3, u_4$ deliver only `efficiency`
-    of what is commanded (a partial actuator loss): a plant of one's own, by composition."""
-
-    inner: hj.Quadrotor
-    efficiency: Float[Array, ""]
-
-    state_names: ClassVar[tuple[str, ...]] = hj.Quadrotor.state_names
-
-    def _delivered(self, u):
-        e = self.efficiency
-        return u * jnp.stack([jnp.ones_like(e), e, e, e])
-
-    def vector_field(self, t, x, u, args):
-        return self.inner.vector_field(t, x, self._delivered(u), args)
-
-    def output(self, x):
-        return self.inner.output(x)
-
-    def failure(self, x) -> Int[Array, ""]:
-        return self.inner.failure(x)
-
-    def actuators(self, x, u):
-        return self.inner.actuators(x, self._delivered(u))
-
-    def tilt(self, x):
-        return self.inner.tilt(x)
-
-    def position_velocity(self, x):
-        return self.inner.position_velocity(x)
-
-    def default_state(self):
-        return self.inner.default_state()
 
 
 STUDY = small_study("own_plant", cases=4, seed=3)

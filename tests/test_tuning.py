@@ -376,6 +376,44 @@ def test_tune_command_rejects_bad_arguments(tmp_path, capsys):
     assert "tuning.budget_s must lie in" in capsys.readouterr().err
 
 
+def test_tuning_problem_on_a_plant_of_ones_own(tmp_path):
+    """`tuning_problem(plant=)` builds every batch on a true plant of one's own
+    (`small_studies.ActuatorLoss`): at full efficiency the exact objectives and the paper's
+    chattering are the quadrotor's to rounding, at 60 % efficiency they are others, on the
+    same sampled cases."""
+    from small_studies import ActuatorLoss
+
+    from tests.test_cli import _tiny_tuning
+
+    path = _tiny_tuning(tmp_path)
+
+    def loss(efficiency):
+        return lambda quadrotor, inputs: ActuatorLoss(inner=quadrotor,
+                                                      efficiency=jnp.asarray(efficiency))
+
+    problems = {e: hj.tuning_problem(path, plant=None if e is None else loss(e))
+                for e in (None, 1.0, 0.6)}  # fmt: skip
+    for e in (1.0, 0.6):
+        for batch in ("train", "valid", "test"):
+            plant = getattr(problems[e], batch).plant
+            assert isinstance(plant, ActuatorLoss), batch
+            np.testing.assert_array_equal(plant.inner.params.m,
+                                          getattr(problems[None], batch).plant.params.m)
+    tuner = problems[None].tuner()
+
+    def exact(problem):
+        fn = eqx.filter_jit(lambda g, c: tuner.exact_objectives(g, c, batched=False))
+        return np.asarray(fn(problem.start, problem.train)[0])
+
+    ref, full, weak = (exact(problems[e]) for e in (None, 1.0, 0.6))
+    assert np.all(np.isfinite(weak)) and np.all(ref > 0)
+    np.testing.assert_allclose(full, ref, rtol=1e-8)
+    np.testing.assert_allclose(problems[1.0].paper_chattering, problems[None].paper_chattering,
+                               rtol=1e-8)  # fmt: skip
+    assert np.all(np.abs(weak / ref - 1) > 1e-3)  # 0.3 s: the weaker torques barely show
+    assert abs(problems[0.6].paper_chattering / problems[None].paper_chattering - 1) > 1e-3
+
+
 @pytest.mark.slow  # about 100 s of compilation on two cores
 def test_run_tuning_writes_every_method_as_it_finishes(tmp_path):
     """The whole study on a tiny file: one gradient step, one CMA-ES generation, one random
