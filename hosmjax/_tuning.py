@@ -641,8 +641,7 @@ def _on_host(tree):
     """The arrays of `tree` in one canonical placement: uncommitted on the default device,
     strongly typed. A program's outputs over a batch sharded across devices come back
     replicated across them, and a weakly typed input is another signature: fed back into
-    the programs as they are, either would compile every program a second time (about a
-    minute of a tuning run's budget on two cores)."""
+    the programs as they are, either would compile every program a second time."""
     return jax.tree_util.tree_map(
         lambda a: jnp.asarray(np.asarray(a)) if isinstance(a, jax.Array) else a, tree
     )

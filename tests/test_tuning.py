@@ -88,9 +88,12 @@ def test_relative_surrogate_reproduces_the_exact_loop(small_problem):
 
     exact = metrics(0.0, "relative")
     rel = metrics(100.0, "relative")
+    wide = metrics(1000.0, "relative")  # the many-parameter study's width
     ab = metrics(1e-2, "absolute")
     np.testing.assert_allclose(rel.chattering, exact.chattering, rtol=5e-3)
     np.testing.assert_allclose(rel.mse_tracking, exact.mse_tracking, rtol=5e-3)
+    np.testing.assert_allclose(wide.chattering, exact.chattering, rtol=1.5e-2)
+    np.testing.assert_allclose(wide.mse_tracking, exact.mse_tracking, rtol=1e-3)
     # the former surrogate: 40 % of the chattering after 2 s (16 % over the 8 s of the study)
     assert np.all(np.asarray(ab.chattering) < 0.5 * np.asarray(exact.chattering))
 
