@@ -187,7 +187,7 @@ def _draw(spec: Dist, keys, qid: int, shape) -> np.ndarray:
 # One case
 # --------------------------------------------------------------------------------------
 def build_case(
-    terms: tuple[str, ...], statics: dict, s: dict, gains: dict | None = None
+    terms: tuple[str, ...], statics: dict, s: dict, gains: dict | None = None, plant=None
 ) -> tuple[ClosedLoop, Case]:
     r"""The design and the case of one set of sampled inputs `s` (arrays, traced or not).
 
@@ -198,7 +198,10 @@ def build_case(
     gains, filter time constants and the controller's $\lambda$ are these instead (as
     `TunableGains.apply` sets them). The plant starts at rest in hover (thrust
     $m g$ of the true mass) at the initial position; the observer's initial errors are
-    ``estimate_scale`` times the offsets."""
+    ``estimate_scale`` times the offsets. `plant`: None, or a function
+    `plant(quadrotor, s) -> AbstractPlant` of the case's `Quadrotor` (its sampled true
+    parameters and tilt limit) and `s`, which returns the true plant the case holds instead
+    (`run_cases`)."""
     params = QuadrotorParams(**{n: s[f"plant.{n}"] for n in PARAM_NAMES})
     nominal = QuadrotorParams(**{n: s[f"nominal.{n}"] for n in PARAM_NAMES})
     position, yaw = _pole_gains(s["controller.position_pole"], s["controller.yaw_pole"])
@@ -263,6 +266,8 @@ def build_case(
         key=s["sim_key"],
         turbulence=turbulence,
     )
+    if plant is not None:
+        case = dataclasses.replace(case, plant=plant(case.plant, s))
     return loop, case
 
 
@@ -366,11 +371,9 @@ def _runner(terms: tuple, statics_items: tuple, n_devices: int, design=None, pla
 
     def one(s):
         gains = {k: s["gains." + k] for k in LOOP_GAINS_KEYS}
-        loop, case = build_case(terms, statics, s, gains)
+        loop, case = build_case(terms, statics, s, gains, plant)
         if design is not None:
             loop = design(loop, s)
-        if plant is not None:
-            case = dataclasses.replace(case, plant=plant(case.plant, s))
         return case_metrics(loop, case, statics)
 
     fn = jax.vmap(one)

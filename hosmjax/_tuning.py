@@ -830,7 +830,7 @@ def tune_gradient(
         return ev.run(_estimate_program, v, key, w, cases, which, sigma, clip, margin, restore)
 
     def update(v, state, g, value, cases, inv):
-        value = _on_host(jnp.asarray(value, v.dtype))
+        value = jnp.asarray(value, v.dtype)  # strongly typed, like `inv`
         return ev.run(_update_program, opt, v, state, g, value, cases, inv)
 
     def case_values(v, cases):
@@ -846,7 +846,7 @@ def tune_gradient(
         j_cases, value = case_values(v, train)
         ev.sims += 1
         value = float(value)
-        inv = _on_host(jnp.asarray(1.0 / value if np.isfinite(value) and value > 0 else 1.0))
+        inv = jnp.asarray(1.0 / value if np.isfinite(value) and value > 0 else 1.0, v.dtype)
         ev.validate(v, value)
         ev.record(step=0, train=value, valid=ev.best[0], accepted=True)
         key = jax.random.PRNGKey(seed)
@@ -857,7 +857,7 @@ def tune_gradient(
         norm0 = None  # the first gradient's norm
         skip_first = 0  # iterations left before the FO gradient is tried again
         backoff = 1  # the next back-off after an explosion
-        w = _on_host(aggregate_weights(j_cases, tuner.how, tuner.level))  # cases' weights
+        w = aggregate_weights(j_cases, tuner.how, tuner.level)  # the cases' weights
     else:
         saved = _on_host(jax.tree_util.tree_map(jnp.asarray, saved))
         v, state, value, inv, key, accepted, k, last, rejected, norm0, skip_first, backoff, w = (
@@ -930,8 +930,7 @@ def tune_gradient(
             v, value = v_new, new_value
             accepted += 1
             if tuner.how != "mean":  # the per-case values that weight the cases' gradients
-                w = _on_host(aggregate_weights(case_values(v, train)[0], tuner.how,
-                                               tuner.level))  # fmt: skip
+                w = aggregate_weights(case_values(v, train)[0], tuner.how, tuner.level)
                 ev.sims += 1
             if accepted % eval_every == 0:
                 row["valid"] = ev.validate(v, value)
@@ -1211,7 +1210,9 @@ def study_batch(study, indices, plant=None) -> tuple[ClosedLoop, Case, Simulatio
         statics = study.groups()[int(g)]
         inputs = sample_inputs(study, idx[groups == g])
         feed = {k: jnp.asarray(v) for k, v in inputs.items() if k != "grid_point"}
-        lp, cs = jax.vmap(lambda s_, st=statics: _case(study.terms, st, s_, plant))(feed)
+        lp, cs = jax.vmap(lambda s_, st=statics: build_case(study.terms, st, s_, plant=plant))(
+            feed
+        )  # fmt: skip
         cfg = dataclasses.replace(group_config(statics, gradients=True), log_every=1)
         if config is not None and cfg != config:
             raise ValueError("tuning: the study's groups differ in their simulation settings")
@@ -1232,13 +1233,6 @@ def study_batch(study, indices, plant=None) -> tuple[ClosedLoop, Case, Simulatio
     loop = eqx.combine(jax.tree_util.tree_map(lambda a: a[0], joined), static)
     case = jax.tree_util.tree_map(lambda *a: jnp.concatenate(a), *cases)
     return loop, case, config
-
-
-def _case(terms, statics, inputs, plant):
-    loop, case = build_case(terms, statics, inputs)
-    if plant is not None:
-        case = dataclasses.replace(case, plant=plant(case.plant, inputs))
-    return loop, case
 
 
 def held_out_table(

@@ -403,12 +403,9 @@ def test_tuning_problem_on_a_plant_of_ones_own(tmp_path):
             np.testing.assert_array_equal(plant.inner.params.m,
                                           getattr(problems[None], batch).plant.params.m)
     tuner = problems[None].tuner()
-
-    def exact(problem):
-        fn = eqx.filter_jit(lambda g, c: tuner.exact_objectives(g, c, batched=False))
-        return np.asarray(fn(problem.start, problem.train)[0])
-
-    ref, full, weak = (exact(problems[e]) for e in (None, 1.0, 0.6))
+    exact = eqx.filter_jit(lambda g, c: tuner.exact_objectives(g, c, batched=False)[0])
+    ref, full, weak = (np.asarray(exact(problems[e].start, problems[e].train))
+                       for e in (None, 1.0, 0.6))  # fmt: skip
     assert np.all(np.isfinite(weak)) and np.all(ref > 0)
     np.testing.assert_allclose(full, ref, rtol=1e-8)
     np.testing.assert_allclose(problems[1.0].paper_chattering, problems[None].paper_chattering,
