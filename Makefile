@@ -16,11 +16,16 @@ $(STAMP): pyproject.toml
 figures: $(STAMP)
 	$(PY) -m paper_figures --out paper_figures/out --readme-copies --force
 
+# The suite runs in TEST_WORKERS processes (pytest-xdist), one test file per process at a
+# time, so that a file's module fixtures and compiled programs are made once: compilation,
+# most of the suite's time, is single-threaded.
+TEST_WORKERS ?= 2
+
 test: $(STAMP)
-	$(PY) -m pytest -q -m "not slow"
+	$(PY) -m pytest -q -m "not slow" -n $(TEST_WORKERS) --dist loadfile
 
 test-all: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check hosmjax tests experiments paper_figures

@@ -1071,6 +1071,7 @@ TUNING_KEYS = {
     "valid_cases": (int, (1, True), None),
     "test_cases": (int, (1, True), None),
     "test_seed_offset": (int, (1, True), None),
+    "method_seed": (int, (0, True), None),
     "budget_s": (float, (0.0, False), None),
     "steps": (int, (1, True), None),
     "step_size": (float, (0.0, False), None),
@@ -1102,7 +1103,8 @@ TUNING_KEYS = {
     "tune": (list, TUNABLE, None),
 }
 TUNING_DEFAULTS = dict(
-    train_cases=128, valid_cases=64, test_cases=256, test_seed_offset=1000, budget_s=300.0,
+    train_cases=128, valid_cases=64, test_cases=256, test_seed_offset=1000, method_seed=None,
+    budget_s=300.0,
     steps=None, step_size=0.5, estimator="first", zeroth_order_sigma=0.05, gradient_clip=1e3,
     eval_every=1, smoothing=100.0, smoothing_mode="relative", segment=None, aggregate="mean",
     level=0.9, mode="reverse", per_axis=False, methods=list(METHODS), cma_popsize=None,
@@ -1370,10 +1372,13 @@ def run_methods(problem: TuningProblem, *, weights: ObjectiveWeights | None = No
     its state after every iteration to
     `checkpoint_METHOD.pkl` (the `checkpoint` of `tune_gradient`); a method whose checkpoint
     exists continues from it (a finished one returns its result at once), so a rerun into
-    the same `out` loses nothing of an interrupted one."""
+    the same `out` loses nothing of an interrupted one. The methods' own random streams
+    (CMA-ES's sampling, random search, the ZO directions) are seeded by `method_seed`, by
+    default the study's seed: another `method_seed` repeats a comparison on the same cases."""
     o = problem.opts
     tuner = problem.tuner(weights)
-    common = dict(mask=problem.mask, seed=int(problem.study.seed), budget_s=o["budget_s"])
+    seed = problem.study.seed if o["method_seed"] is None else o["method_seed"]
+    common = dict(mask=problem.mask, seed=int(seed), budget_s=o["budget_s"])
     runs = {}
 
     def say(tag):

@@ -50,6 +50,9 @@ def test_tuning_file_is_validated():
         parse_tuning(STUDY.replace('methods = ["gradient",', 'methods = ["adam",'))
     with pytest.raises(ValueError, match="no \\[tuning\\] table"):
         parse_tuning(STUDY.split("[tuning]")[0])
+    with pytest.raises(ValueError, match="tuning.method_seed"):
+        parse_tuning(STUDY.replace("[tuning]\n", "[tuning]\nmethod_seed = -1\n"))
+    assert parse_tuning(STUDY)[0]["method_seed"] is None  # the study's seed
 
 
 def test_study_batch_joins_both_readings_and_splits_evenly():
@@ -412,6 +415,35 @@ def test_tuning_problem_on_a_plant_of_ones_own(tmp_path):
                                rtol=1e-8)  # fmt: skip
     assert np.all(np.abs(weak / ref - 1) > 1e-3)  # 0.3 s: the weaker torques barely show
     assert abs(problems[0.6].paper_chattering / problems[None].paper_chattering - 1) > 1e-3
+
+
+def test_method_seed_seeds_every_method_and_leaves_the_cases(tmp_path, monkeypatch):
+    """`tuning.method_seed` is the seed every method is given (by default the study's), so
+    that a comparison can be repeated with other random streams on the same sampled cases."""
+    from tests.test_cli import _tiny_tuning
+
+    path = _tiny_tuning(tmp_path)
+    seeded = tmp_path / "seeded.toml"
+    seeded.write_text(path.read_text().replace("[tuning]\n", "[tuning]\nmethod_seed = 11\n"))
+
+    class Seen(Exception):
+        pass
+
+    def method(*args, seed, **kwargs):
+        raise Seen(seed)
+
+    for name in ("tune_gradient", "tune_cma", "tune_random"):
+        monkeypatch.setattr(f"hosmjax._tuning.{name}", method)
+    masses = {}
+    for p, expected in ((path, 7), (seeded, 11)):  # sweeps/tuning.toml: seed = 7
+        with pytest.raises(Seen) as seen:
+            hj.run_tuning(p, tmp_path / p.stem, progress=False)
+        assert seen.value.args == (expected,)
+        problem = hj.tuning_problem(p)
+        masses[expected] = [np.asarray(getattr(problem, b).plant.params.m)
+                            for b in ("train", "valid", "test")]  # fmt: skip
+    for a, b in zip(masses[7], masses[11], strict=True):
+        np.testing.assert_array_equal(a, b)
 
 
 @pytest.mark.slow  # about 100 s of compilation on two cores
