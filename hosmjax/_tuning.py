@@ -50,21 +50,30 @@ $$\alpha = \operatorname{clip}\Big(\frac{-\operatorname{tr}\operatorname{Cov}(\h
 the same trade-off in mean-squared-error form). The chattering constraint's gradient is the
 surrogate's (FO) one in every estimator but the pure ZO one.
 
-**Steps and exact-loop acceptance** (`tune_gradient`). Near the chattering limit, a step that
-lowers the other terms would raise the chattering into a penalty far steeper than they are;
-the step direction is then the objective's gradient with its component along the chattering
-gradient removed (gradient projection onto the constraint's tangent; optionally tilted back
-from the limit, `restore`), plus the penalty's own gradient beyond the limit. An optax
-transformation (default: the direction normalised) turns it into a step, and
-`optax.scale_by_backtracking_linesearch` sets its length with the *exact*
-loop's training objective as the line search's value; a step is kept only if that objective
-falls, so the exact training objective is monotone over accepted steps by construction. The
-pathwise derivative of a case through a long chattering horizon can blow up (its
-sensitivities grow exponentially where the sliding mode is lost); each case's gradient is
-clipped at a multiple of the median norm (`clip_rows`), and where the batch's gradient has
-exploded all the same, or two line searches along one gradient failed, the iteration takes
-the exact loop's ZO estimate instead. The best gains on a validation batch (exact loop) are
-returned.
+**Steps and exact-loop acceptance** (`tune_gradient`). Near the chattering limit, a step
+that lowers the other terms would raise the chattering into a penalty far steeper than they
+are; the step direction is then the objective's gradient with its component along the
+chattering gradient removed (gradient projection onto the constraint's tangent; optionally
+tilted back from the limit, `restore`), plus the penalty's own gradient beyond the limit. An
+optax transformation (default: the direction normalised) turns it into a step, and
+`optax.scale_by_backtracking_linesearch` sets its length with the *exact* loop's training
+objective as the line search's value; a step is kept only if that objective falls, so the
+exact training objective is monotone over accepted steps by construction. The projection
+makes the step tangent to the limit as the surrogate sees it; near the limit the tracking
+term's gradient lies mostly along the limit's normal, so a small error of the surrogate
+there sends a tangent step across the limit, where the penalty is far steeper than the
+tracking term. Each trial design of the line search whose exact chattering is above a share
+`correction` of the limit is therefore first moved back to that level along the chattering
+gradient (one Newton step on the constraint, the second-order correction of SQP methods),
+and the step goes to the moved design. The pathwise derivative of a case through a long
+chattering horizon can blow up (its sensitivities grow exponentially where the sliding mode
+is lost); each case's gradient is clipped at a multiple of the median norm (`clip_rows`),
+and where the batch's gradient has exploded all the same, or two line searches along one
+gradient failed, the iteration takes the exact loop's ZO estimate instead. Either is
+evidence that the pathwise derivative does not describe the exact loop where the design is
+(a surrogate's bias is what is left of its gradient at a constrained optimum), so the FO
+gradient is then skipped for a number of iterations that doubles while it keeps failing. The
+best gains on a validation batch (exact loop) are returned.
 
 **Memory.** Each step is rematerialised in the reverse pass (`jax.checkpoint`): one carry per
 step is kept, and one step's intermediates at a time; `segment` also rematerialises segments
@@ -596,12 +605,49 @@ def _estimate_program(tuner, template, frozen, v, key, w, cases, which, sigma, c
     return g, projected, est
 
 
-def _linesearch_value(v, cases, inv, tuner, template, frozen):
-    """The line search's value: the exact training objective over its starting value."""
-    return tuner.exact_loss(_combine(template, frozen, v), cases) * inv
+def _corrected_value(tuner, template, frozen, v, cases, normal, target):
+    r"""The exact batch objective of a trial design `v` after the chattering correction: where
+    its exact mean chattering is above `target` [N/s], `v` is first moved back to that level
+    along `normal` (the batch's chattering gradient at the step's start),
+    $v - \max(0, \overline{\mathrm{TV}}(v) - \text{target})\, n / \|n\|^2$ (the second-order
+    correction of SQP methods: one Newton step on the constraint); `target = 0` moves nothing.
+    Returns the objective and the mean chattering of the design evaluated last. One exact
+    simulation, in a loop run once or twice, so that the program holds one copy of it."""
+    nn = jnp.dot(normal, normal)
+
+    def body(c):
+        u, _, _, k, _ = c
+        j, tv = tuner.exact_objectives(_combine(template, frozen, u), cases, batched=False)
+        value, tv = _finite(tuner.batch(j, tv)), jnp.mean(tv)
+        over = tv - target
+        move = (k == 0) & (target > 0) & (over > 0) & (nn > 0) & jnp.isfinite(over)
+        u = u - jnp.where(move, over / jnp.where(nn > 0, nn, 1.0), 0.0) * normal
+        return u, value, move, k + 1, tv
+
+    zero = jnp.zeros((), v.dtype)
+    init = (v, zero, jnp.asarray(False), jnp.asarray(0), zero)
+    _, value, _, _, tv = jax.lax.while_loop(lambda c: (c[3] == 0) | c[2], body, init)
+    return value, tv
 
 
-def _update_program(tuner, template, frozen, opt, v, state, g, value, cases, inv):
+def _corrected_design(v, chattering, normal, target):
+    """`v` moved back to the chattering level `target` along `normal` where its exact mean
+    `chattering` is above it (the correction of `_corrected_value`, on the host)."""
+    over = float(chattering) - float(target)
+    nn = float(jnp.dot(normal, normal))
+    if not (float(target) > 0 and over > 0 and nn > 0):
+        return v
+    return v - (over / nn) * normal
+
+
+def _linesearch_value(v, cases, inv, tuner, template, frozen, normal, target):
+    """The line search's value at a trial design: the exact training objective, over its
+    starting value, of the trial design after the chattering correction (`_corrected_value`)."""
+    return _corrected_value(tuner, template, frozen, v, cases, normal, target)[0] * inv
+
+
+def _update_program(tuner, template, frozen, opt, v, state, g, value, cases, inv, normal,
+                    target):  # fmt: skip
     # The optimiser sees the objective over its starting value (`inv` = 1 / J_0): its steps
     # are then free of the objective's units, as the log-gain coordinates are. optax mixes
     # its int32 counters with floats: standard promotion there even when the caller runs
@@ -609,14 +655,15 @@ def _update_program(tuner, template, frozen, opt, v, state, g, value, cases, inv
     with jax.numpy_dtype_promotion("standard"):
         step, state = opt.update(g * inv, state, v, value=value * inv, grad=g * inv,
                                  value_fn=_linesearch_value, cases=cases, inv=inv, tuner=tuner,
-                                 template=template, frozen=frozen)  # fmt: skip
+                                 template=template, frozen=frozen, normal=normal,
+                                 target=target)  # fmt: skip
     ls = state[-1]
     return v + step, state, ls.value / inv, ls.info.num_linesearch_steps, ls.learning_rate
 
 
 def _case_values_program(tuner, template, frozen, v, cases):
     j, tv = tuner.exact_objectives(_combine(template, frozen, v), cases, batched=False)
-    return j, tuner.batch(j, tv)
+    return j, tuner.batch(j, tv), jnp.mean(tv)
 
 
 @functools.cache
@@ -785,6 +832,7 @@ def tune_gradient(
     min_step_scale: float = 1e-3,
     margin: float = 0.02,
     restore: float = 0.0,
+    correction: float = 0.998,
     mask: TunableGains | None = None,
     eval_every: int = 1,
     seed: int = 0,
@@ -798,20 +846,28 @@ def tune_gradient(
     backtracking line search on the exact training objective (up to `max_step_scale` times the
     optimizer's step, halved up to `max_backtracking` times, doubled after each step); the step
     kept only if that objective falls (after a rejected step, a deterministic estimator's
-    gradient is reused and the line search goes on from its shortened step). Within `margin` of
+    gradient at the same design is reused, also after ZO iterations in between, and the line
+    search goes on from its shortened step). Within `margin` of
     the chattering limit the direction can tilt back from it by `restore`
     (`projected_direction`; 0, no tilt, by default). A line search whose step has shrunk below
     `min_step_scale` times the optimizer's is started afresh (its state re-initialised) at the
-    next iteration. Per-case gradients are clipped at `clip`
+    next iteration. Each trial design of the line search whose exact chattering is above
+    `correction` times the limit (for a design already beyond the limit: above its own
+    chattering) is first moved back to that level along the chattering gradient
+    (`_corrected_value`: a second-order correction, which follows a curved limit and
+    removes the part of the step along the limit's normal that a biased direction has); the
+    step goes to the corrected design, and `sims` counts a trial once, its correction not
+    (0: no correction). Per-case gradients are clipped at `clip`
     times their median norm (`clip_rows`). Where the pathwise derivative explodes (more than a
     fraction `explode` of the cases clipped, or the gradient a thousand times longer than the
-    first one) or two line searches along one gradient have failed, that iteration's direction
-    is the exact loop's zeroth-order estimate instead (`estimator` "zeroth"; the row's
-    `estimator` records it, and `exploded` the iterations where the FO gradient was computed and
-    discarded). After an explosion the FO gradient is not computed again for one iteration, then
-    two, four, ... while it keeps exploding (the back-off is reset by an FO gradient that does
-    not explode), so a regime where the pathwise derivative is useless costs the ZO estimate
-    alone. Runs until `steps` iterations or `budget_s` seconds of wall time (compilation
+    first one) or two line searches along one FO gradient have failed, that iteration's
+    direction is the exact loop's zeroth-order estimate instead (`estimator` "zeroth"; the
+    row's `estimator` records it, and `exploded` the iterations where the FO gradient was
+    computed and discarded). After either, the FO gradient is not tried again for one
+    iteration, then two, four, ... while it keeps exploding or failing (the back-off is reset
+    by an accepted FO step), so a regime where the pathwise derivative is useless (near a
+    constrained optimum, where what is left of the surrogate's gradient is its bias) costs the
+    ZO estimate alone. Runs until `steps` iterations or `budget_s` seconds of wall time (compilation
     included; at least one iteration), validating every `eval_every` accepted steps. Returns the
     best validated gains and the history (one row per iteration, `train` the exact objective
     after it).
@@ -822,6 +878,7 @@ def tune_gradient(
     counts the time before the interruption)."""
     _check_budget(budget_s, steps)
     check_choice("estimator", estimator, ESTIMATORS)
+    check_range("correction", correction, low=0.0, high=1.0, low_inclusive=True)
     mask = tune_mask() if mask is None else mask
     ev = _Evaluator(tuner, gains, mask, train, valid, callback, checkpoint, "gradient")
     opt = _step_rule(step_size, max_backtracking, max_step_scale, optimizer)
@@ -829,21 +886,34 @@ def tune_gradient(
     def estimate(v, key, w, cases, which):
         return ev.run(_estimate_program, v, key, w, cases, which, sigma, clip, margin, restore)
 
-    def update(v, state, g, value, cases, inv):
+    limit = tuner.weights.chattering_limit
+    target = jnp.asarray(correction * limit if limit > 0 else 0.0, ev.flat0.dtype)  # N/s
+
+    def step_target(chattering):
+        """The correction's level: a design already beyond the limit is not forced back onto
+        it in one Newton step (far from the limit the linearisation does not hold); there the
+        correction only undoes a step's increase of its chattering, and the penalty's
+        gradient in the direction brings it back."""
+        if limit > 0 and float(target) > 0 and chattering > limit:
+            return jnp.asarray(chattering, ev.flat0.dtype)
+        return target
+
+    def update(v, state, g, value, cases, inv, normal, target):
         value = jnp.asarray(value, v.dtype)  # strongly typed, like `inv`
-        return ev.run(_update_program, opt, v, state, g, value, cases, inv)
+        return ev.run(_update_program, opt, v, state, g, value, cases, inv, normal, target)
 
     def case_values(v, cases):
         return ev.run(_case_values_program, v, cases)
 
     names = ("v", "state", "value", "inv", "key", "accepted", "k", "last", "rejected", "norm0",
-             "skip_first", "backoff", "w")  # the loop's state, as checkpointed  # fmt: skip
+             "skip_first", "backoff", "w", "chattering")  # the loop's state, checkpointed
     saved = ev.restore()
     if saved is None:
         v = ev.flat0
         with jax.numpy_dtype_promotion("standard"):
             state = _on_host(opt.init(v))
-        j_cases, value = case_values(v, train)
+        j_cases, value, chattering = case_values(v, train)
+        chattering = float(chattering)  # the design's exact mean chattering
         ev.sims += 1
         value = float(value)
         inv = jnp.asarray(1.0 / value if np.isfinite(value) and value > 0 else 1.0, v.dtype)
@@ -852,17 +922,17 @@ def tune_gradient(
         key = jax.random.PRNGKey(seed)
         accepted = 0
         k = 0
-        last = None  # the gradient at the current design, when it can be reused
-        rejected = 0  # consecutive rejected steps
+        last = None  # the FO gradient at the current design, when it can be reused
+        rejected = 0  # rejected steps along it (for "blend": consecutive rejected steps)
         norm0 = None  # the first gradient's norm
         skip_first = 0  # iterations left before the FO gradient is tried again
         backoff = 1  # the next back-off after an explosion
         w = aggregate_weights(j_cases, tuner.how, tuner.level)  # the cases' weights
     else:
         saved = _on_host(jax.tree_util.tree_map(jnp.asarray, saved))
-        v, state, value, inv, key, accepted, k, last, rejected, norm0, skip_first, backoff, w = (
-            saved[n] for n in names
-        )  # fmt: skip
+        (v, state, value, inv, key, accepted, k, last, rejected, norm0, skip_first, backoff, w,
+         chattering) = (saved[n] for n in names)  # fmt: skip
+        chattering = float(chattering)
         value, accepted, k, rejected = float(value), int(accepted), int(k), int(rejected)
         skip_first, backoff = int(skip_first), int(backoff)
         norm0 = None if norm0 is None else float(norm0)
@@ -872,7 +942,7 @@ def tune_gradient(
             return
         loc = dict(v=v, state=state, value=value, inv=inv, key=key, accepted=accepted, k=k,
                    last=last, rejected=rejected, norm0=norm0, skip_first=skip_first,
-                   backoff=backoff, w=w)  # fmt: skip
+                   backoff=backoff, w=w, chattering=chattering)  # fmt: skip
         ev.save(jax.device_get(loc))
 
     if saved is None:
@@ -882,9 +952,9 @@ def tune_gradient(
         key, sub = jax.random.split(key)
         which = estimator
         exploded = False
-        if last is None and skip_first > 0 and estimator != "zeroth":
+        if skip_first > 0 and estimator != "zeroth":
             skip_first -= 1
-            which = "zeroth"  # backing off from an exploded pathwise derivative
+            which = "zeroth"  # backing off from an exploded or failed pathwise derivative
         elif last is None:
             g, projected, est = estimate(v, sub, w, train, which)
             # a batch simulation of the surrogate (FO) and two of the exact loop (ZO, 2N)
@@ -896,9 +966,7 @@ def tune_gradient(
                 if exploded:  # the pathwise derivative exploded: the exact loop's ZO
                     which = "zeroth"
                     skip_first, backoff = backoff, 2 * backoff
-                else:
-                    backoff = 1
-        elif rejected >= 2:
+        elif rejected >= 2 and estimator != "first":
             which = "zeroth"  # two line searches failed along this gradient: a new direction
         else:
             g, projected, est = last
@@ -908,12 +976,24 @@ def tune_gradient(
         if not bool(jnp.all(jnp.isfinite(g))):
             ev.record(step=k, train=value, accepted=False, note="non-finite gradient")
             rejected, last = rejected + 1, None
+            if which == "first":  # the same at this design: back off from it
+                skip_first, backoff = backoff, 2 * backoff
             save()
             continue
-        v_new, state, new_value, n_ls, lr = update(v, state, g, jnp.asarray(value), train, inv)
+        normal = jnp.where(jnp.isfinite(est["chattering_grad"]), est["chattering_grad"], 0.0)
+        level = step_target(chattering)
+        v_new, state, new_value, n_ls, lr = update(v, state, g, jnp.asarray(value), train, inv,
+                                                   normal, level)  # fmt: skip
         ev.sims += int(n_ls)
         new_value = float(new_value)
         ok = bool(jnp.all(jnp.isfinite(v_new))) and np.isfinite(new_value) and new_value < value
+        if ok and float(target) > 0:  # the line search's value is the corrected design's
+            tv_new = float(case_values(v_new, train)[2])
+            moved = _corrected_design(v_new, tv_new, normal, level)
+            # a moved design's chattering is its level, to second order (a Newton step)
+            chattering = float(level) if moved is not v_new else tv_new
+            v_new = _on_host(moved)
+            ev.sims += 1
         row = dict(step=k, estimator=which, alpha=est["alpha"], projected=bool(projected),
                    linesearch_steps=int(n_ls), step_scale=lr, accepted=ok,
                    exploded=exploded)  # fmt: skip
@@ -924,8 +1004,18 @@ def tune_gradient(
         for name in ("clipped", "zeroth_failed"):
             if name in est:
                 row[name] = int(est[name])
-        rejected = 0 if ok else rejected + 1
-        last = None if ok or which != "first" else (g, projected, est)
+        if ok:
+            rejected = 0
+            last = None
+            backoff = 1 if which == "first" else backoff
+        elif which == "first":  # the FO gradient is kept while the design stays
+            rejected += 1
+            last = (g, projected, est)
+            if rejected >= 2:  # not a descent direction of the exact loop: back off from it
+                skip_first, backoff = backoff, 2 * backoff
+        elif estimator != "first":
+            rejected += 1
+            last = None
         if ok:
             v, value = v_new, new_value
             accepted += 1
@@ -1078,6 +1168,7 @@ TUNING_KEYS = {
     "estimator": (str, ESTIMATORS, None),
     "zeroth_order_sigma": (float, (0.0, False), None),
     "gradient_clip": (float, (1.0, True), None),
+    "chattering_correction": (float, (0.0, True), 1.0),
     "eval_every": (int, (1, True), None),
     "smoothing": (float, (0.0, False), None),
     "smoothing_mode": (str, SMOOTHING_MODES, None),
@@ -1106,8 +1197,9 @@ TUNING_DEFAULTS = dict(
     train_cases=128, valid_cases=64, test_cases=256, test_seed_offset=1000, method_seed=None,
     budget_s=300.0,
     steps=None, step_size=0.5, estimator="first", zeroth_order_sigma=0.05, gradient_clip=1e3,
-    eval_every=1, smoothing=100.0, smoothing_mode="relative", segment=None, aggregate="mean",
-    level=0.9, mode="reverse", per_axis=False, methods=list(METHODS), cma_popsize=None,
+    chattering_correction=0.998, eval_every=1, smoothing=100.0, smoothing_mode="relative",
+    segment=None, aggregate="mean", level=0.9, mode="reverse", per_axis=False,
+    methods=list(METHODS), cma_popsize=None,
     cma_sigma=0.3, random_sigma=0.3, random_batch=8, w_tracking=1.0, w_estimation=0.0, w_effort=0.0,
     w_chattering=0.0, w_failure=10.0, settle=2.0, chattering_ratio=1.2, chattering_penalty=1.0,
     front_ratios=[1.0, 1.2, 1.5, 2.0], tune=["gamma", "alpha", "position_poles", "yaw_poles"],
@@ -1397,6 +1489,7 @@ def run_methods(problem: TuningProblem, *, weights: ObjectiveWeights | None = No
                 tuner, problem.start, problem.train, problem.valid, steps=o["steps"],
                 step_size=o["step_size"], estimator=o["estimator"],
                 sigma=o["zeroth_order_sigma"], clip=o["gradient_clip"],
+                correction=o["chattering_correction"],
                 eval_every=o["eval_every"], callback=say(method), **common,
             )  # fmt: skip
         elif method == "cma":

@@ -9,6 +9,7 @@ import jax
 import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 import hosmjax as hj
@@ -53,6 +54,9 @@ def test_tuning_file_is_validated():
     with pytest.raises(ValueError, match="tuning.method_seed"):
         parse_tuning(STUDY.replace("[tuning]\n", "[tuning]\nmethod_seed = -1\n"))
     assert parse_tuning(STUDY)[0]["method_seed"] is None  # the study's seed
+    with pytest.raises(ValueError, match="tuning.chattering_correction must lie in"):
+        parse_tuning(STUDY.replace("chattering_correction = 0.998", "chattering_correction = 1.5"))
+    assert parse_tuning(STUDY)[0]["chattering_correction"] == 0.998
 
 
 def test_study_batch_joins_both_readings_and_splits_evenly():
@@ -266,6 +270,55 @@ def test_projected_direction_slides_along_the_chattering_limit():
     np.testing.assert_allclose(d, g)
 
 
+def test_chattering_correction_is_a_newton_step_onto_the_limit(small_problem):
+    """A trial design above the chattering target is moved back along the chattering gradient
+    (here from central differences of the exact loop) by one Newton step: the exact chattering
+    there is at the target to second order in the overshoot, and the line search's value is
+    the exact objective of the moved design; below the target, or with the target at 0,
+    nothing moves."""
+    from hosmjax._tuning import _combine, _corrected_design, _corrected_value
+
+    cases, cfg, _ = small_problem
+    weights = hj.ObjectiveWeights(settle=0.2, chattering_limit=1.0, chattering_penalty=1.0)
+    tuner = hj.Tuner(base=hj.paper_loop(), config=cfg, weights=weights)
+    paper = hj.TunableGains.paper()
+    template, frozen = eqx.partition(paper, hj.tune_mask())
+    v0 = jax.flatten_util.ravel_pytree(template)[0]
+    d = v0.shape[0]
+
+    @jax.jit
+    def chattering(rows):  # the exact mean chattering of each design in `rows`
+        designs = jax.vmap(lambda r: _combine(template, frozen, r))(jnp.repeat(rows, 2, axis=0))
+        _, tv = tuner.exact_objectives(designs, jax.tree_util.tree_map(
+            lambda x: jnp.tile(x, (rows.shape[0],) + (1,) * (x.ndim - 1)), cases))
+        return tv.reshape(rows.shape[0], 2).mean(1)
+
+    h = 1e-3
+    e = jnp.eye(d)
+    tv = chattering(jnp.concatenate([v0 + h * e, v0 - h * e, v0[None]]))
+    n = (tv[:d] - tv[d : 2 * d]) / (2 * h)
+    tv0 = float(tv[-1])
+    v1 = v0 + 0.05 * n / jnp.linalg.norm(n)  # a step up the chattering
+    tv1 = float(chattering(v1[None])[0])
+    target = jnp.asarray(0.5 * (tv0 + tv1))
+    value = eqx.filter_jit(_corrected_value)
+    got, tv_c = value(tuner, template, frozen, v1, cases, n, target)
+    moved = _corrected_design(v1, tv1, n, target)
+    assert float(jnp.linalg.norm(moved - v1)) > 0
+    exact_c = float(chattering(moved[None])[0])
+    assert float(tv_c) == pytest.approx(exact_c, rel=1e-12)
+    assert abs(exact_c - float(target)) < 0.1 * abs(tv1 - float(target))  # Newton: 2nd order
+    exact = eqx.filter_jit(tuner.exact_loss)
+    assert float(got) == pytest.approx(float(exact(_combine(template, frozen, moved), cases)),
+                                       rel=1e-12)  # fmt: skip
+    for t in (jnp.asarray(tv1 + 1.0), jnp.zeros(())):  # below the target, or no target
+        got, tv_c = value(tuner, template, frozen, v1, cases, n, t)
+        assert float(tv_c) == pytest.approx(tv1, rel=1e-12)
+        assert float(got) == pytest.approx(float(exact(_combine(template, frozen, v1), cases)),
+                                           rel=1e-12)  # fmt: skip
+        assert _corrected_design(v1, tv1, n, t) is v1
+
+
 def test_clip_rows_bounds_an_exploding_case_and_keeps_the_rest():
     """One case's pathwise gradient blown up (or non-finite) sets the mean's direction alone;
     clipped to `clip` times the median norm, it is bounded and the other rows are unchanged."""
@@ -328,6 +381,27 @@ def test_gradient_tuning_never_raises_the_exact_training_objective(small_problem
     assert np.all(np.diff([r["train"] for r in hist_blend]) <= 0.0)
     valid = [r["valid"] for r in history if "valid" in r]
     assert float(exact(best, cases)) == pytest.approx(min(valid), rel=1e-12)
+
+
+def test_a_failing_first_order_gradient_is_reused_and_backed_off(small_problem):
+    """Where the FO direction does not lower the exact loop (here every step is taken uphill,
+    so that every line search fails), it is computed once at the design and reused, and after
+    two failed line searches along it the iterations take the ZO estimate: one, then two
+    before the FO gradient is tried again, doubling while it keeps failing."""
+    cases, cfg, weights = small_problem
+    tuner = hj.Tuner(base=hj.paper_loop(), config=cfg, weights=weights, segment=50)
+    uphill = optax.normalize_by_update_norm(0.5)
+    _, history = hj.tune_gradient(tuner, hj.TunableGains.paper(), cases, cases, steps=7,
+                                  optimizer=uphill)  # fmt: skip
+    rows = history[1:]
+    assert [r["estimator"] for r in rows] == ["first", "first", "zeroth", "first", "zeroth",
+                                              "zeroth", "first"]  # fmt: skip
+    assert not any(r["accepted"] or r["exploded"] for r in rows)
+    assert all(r["train"] == history[0]["train"] for r in rows)
+    first = [r for r in rows if r["estimator"] == "first"]
+    assert len({(r["norm_first"], r["smooth_value"]) for r in first}) == 1  # computed once
+    # the line search went on from its shortened step along the reused gradient
+    assert first[1]["step_scale"] < first[0]["step_scale"]
 
 
 def test_cma_and_random_search_keep_the_best_validated_gains(small_problem):
