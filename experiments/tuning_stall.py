@@ -98,9 +98,8 @@ def main(argv=None) -> int:
     g, normal = np.asarray(g), np.asarray(est["chattering_grad"])
     out["projected"] = bool(projected)
     out["surrogate"] = line(-g)
-    u = -g / np.linalg.norm(g)
-    trial = v0 + np.asarray(STEPS)[:, None] * u
-    _, tv_t, _ = evaluate(trial)
+    trial = v0 + np.asarray(STEPS)[:, None] * (-g / np.linalg.norm(g))
+    tv_t = np.asarray(out["surrogate"]["chattering_over_limit"]) * limit  # evaluated by `line`
     over = np.maximum(tv_t - a.correction * limit, 0.0)
     out["surrogate_corrected"] = line(-g, trial - (over / (normal @ normal))[:, None] * normal)
 

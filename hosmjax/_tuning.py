@@ -613,15 +613,12 @@ def _corrected_value(tuner, template, frozen, v, cases, normal, target):
     correction of SQP methods: one Newton step on the constraint); `target = 0` moves nothing.
     Returns the objective and the mean chattering of the design evaluated last. One exact
     simulation, in a loop run once or twice, so that the program holds one copy of it."""
-    nn = jnp.dot(normal, normal)
 
     def body(c):
         u, _, _, k, _ = c
         j, tv = tuner.exact_objectives(_combine(template, frozen, u), cases, batched=False)
         value, tv = _finite(tuner.batch(j, tv)), jnp.mean(tv)
-        over = tv - target
-        move = (k == 0) & (target > 0) & (over > 0) & (nn > 0) & jnp.isfinite(over)
-        u = u - jnp.where(move, over / jnp.where(nn > 0, nn, 1.0), 0.0) * normal
+        u, move = _chattering_move(u, tv, normal, jnp.where(k == 0, target, 0.0))
         return u, value, move, k + 1, tv
 
     zero = jnp.zeros((), v.dtype)
@@ -630,14 +627,21 @@ def _corrected_value(tuner, template, frozen, v, cases, normal, target):
     return value, tv
 
 
+def _chattering_move(u, chattering, normal, target):
+    """The Newton step of the correction: `u` moved back to the chattering level `target`
+    along `normal` where its exact mean `chattering` is above it (`target = 0`: never), and
+    whether it moved."""
+    nn = jnp.dot(normal, normal)
+    over = chattering - target
+    move = (target > 0) & (over > 0) & (nn > 0) & jnp.isfinite(over)
+    return u - jnp.where(move, over / jnp.where(nn > 0, nn, 1.0), 0.0) * normal, move
+
+
 def _corrected_design(v, chattering, normal, target):
-    """`v` moved back to the chattering level `target` along `normal` where its exact mean
-    `chattering` is above it (the correction of `_corrected_value`, on the host)."""
-    over = float(chattering) - float(target)
-    nn = float(jnp.dot(normal, normal))
-    if not (float(target) > 0 and over > 0 and nn > 0):
-        return v
-    return v - (over / nn) * normal
+    """The correction of `_corrected_value` on the host: the moved design, or `v` itself
+    where it does not move."""
+    moved, move = _chattering_move(v, chattering, normal, target)
+    return moved if bool(move) else v
 
 
 def _linesearch_value(v, cases, inv, tuner, template, frozen, normal, target):
@@ -923,7 +927,7 @@ def tune_gradient(
         accepted = 0
         k = 0
         last = None  # the FO gradient at the current design, when it can be reused
-        rejected = 0  # rejected steps along it (for "blend": consecutive rejected steps)
+        rejected = 0  # rejected steps along it
         norm0 = None  # the first gradient's norm
         skip_first = 0  # iterations left before the FO gradient is tried again
         backoff = 1  # the next back-off after an explosion
@@ -966,8 +970,6 @@ def tune_gradient(
                 if exploded:  # the pathwise derivative exploded: the exact loop's ZO
                     which = "zeroth"
                     skip_first, backoff = backoff, 2 * backoff
-        elif rejected >= 2 and estimator != "first":
-            which = "zeroth"  # two line searches failed along this gradient: a new direction
         else:
             g, projected, est = last
         if which == "zeroth" and estimator != "zeroth":
@@ -1005,18 +1007,8 @@ def tune_gradient(
             if name in est:
                 row[name] = int(est[name])
         if ok:
-            rejected = 0
-            last = None
+            rejected, last = 0, None
             backoff = 1 if which == "first" else backoff
-        elif which == "first":  # the FO gradient is kept while the design stays
-            rejected += 1
-            last = (g, projected, est)
-            if rejected >= 2:  # not a descent direction of the exact loop: back off from it
-                skip_first, backoff = backoff, 2 * backoff
-        elif estimator != "first":
-            rejected += 1
-            last = None
-        if ok:
             v, value = v_new, new_value
             accepted += 1
             if tuner.how != "mean":  # the per-case values that weight the cases' gradients
@@ -1024,6 +1016,11 @@ def tune_gradient(
                 ev.sims += 1
             if accepted % eval_every == 0:
                 row["valid"] = ev.validate(v, value)
+        elif which == "first":  # the FO gradient is kept while the design stays
+            rejected += 1
+            last = (g, projected, est)
+            if rejected >= 2:  # not a descent direction of the exact loop: back off from it
+                skip_first, backoff = backoff, 2 * backoff
         if float(lr) < min_step_scale:  # the line search's step has shrunk to nothing
             with jax.numpy_dtype_promotion("standard"):
                 state = _on_host(opt.init(v))
