@@ -430,9 +430,9 @@ def main(argv: list[str] | None = None) -> int:
     anything else is a bug and shows its traceback."""
     args = build_parser().parse_args(argv)
     name = f"hosmjax {args.command}"
-    if argv is None and args.command == "tune":
-        # a command-line process, before JAX's backend starts: the tuning batches are laid
-        # out over every core (`shard_cases`)
+    if argv is None and args.command in ("montecarlo", "compare", "tune"):
+        # a command-line process, before JAX's backend starts: the Monte Carlo chunks and
+        # the tuning batches are laid out over every core (`run_study`, `shard_cases`)
         hj.split_host_devices()
     _enable_x64()
     try:

@@ -251,14 +251,22 @@ class StepSummary(eqx.Module):
 
 
 class LoopState(eqx.Module):
-    """The scan carry: true plant state, the derivative source's state (its own pytree),
-    the turbulence state, status and failure time."""
+    r"""The scan carry: true plant state, the derivative source's state (its own pytree),
+    the turbulence state, status and failure time, and the measurement noise $n_k$ of the
+    step the carry enters (None for a noise-free case).
+
+    The loop is stepped at $k = 0, 1, 2, \dots$ from `initial_state`: $n_k$ is drawn by the
+    step before it (by `initial_state` for $k = 0$) from the case's noise stream at index $k$,
+    so it is the same number as a draw inside step $k$. Drawn there, XLA's CPU backend would
+    fuse the draw (the stream's hash and the inverse error function) into every consumer of
+    the measurement and evaluate it once per consumer; carried, it is computed once."""
 
     x: Float[Array, "14"]
     observer: PyTree
     wind_state: Float[Array, "5"]
     status: Int[Array, ""]
     fail_time: Float[Array, ""]
+    noise: Float[Array, "4"] | None = None
 
 
 class SimulationResult(eqx.Module):
@@ -280,11 +288,19 @@ def _stream_key(case: Case, stream: int, k):
     return jax.random.fold_in(jax.random.fold_in(case.key, stream), k)
 
 
-def _measure(case: Case, x, k):
+def _noise(case: Case, k):
+    """The standard normal draw $n_k$ of the measurement noise (`LoopState.noise`)."""
+    if case.noise_std is None:
+        return None
+    return jax.random.normal(_stream_key(case, 0, k), (4,))
+
+
+def _measure(case: Case, x, noise):
+    r"""$y_k = h(x(t_k)) + \sigma n_k$ from the carried draw $n_k$."""
     y = case.plant.output(x)
     if case.noise_std is None:
         return y
-    return y + case.noise_std * jax.random.normal(_stream_key(case, 0, k), (4,))
+    return y + case.noise_std * noise
 
 
 def control_step(
@@ -296,9 +312,11 @@ def control_step(
     log: bool,
     wind_process: DiscreteDryden | None = None,
 ):
-    """One sampling period of the closed loop; returns the new carry and, when `log`, the
+    r"""One sampling period of the closed loop; returns the new carry and, when `log`, the
     full `Signals` at $t_k$, else the cheap `StepSummary`. `wind_process` is
-    `case.turbulence` discretized at `config.dt` (see `wind_process`)."""
+    `case.turbulence` discretized at `config.dt` (see `wind_process`). Steps are taken at
+    $k = 0, 1, 2, \dots$ from `initial_state`, each on the carry of the one before: the carry
+    holds step $k$'s measurement noise (`LoopState`)."""
     next_carry, summary, record = _step(loop, case, config, carry, k, wind_process)
     if not log:
         return next_carry, summary
@@ -326,7 +344,7 @@ def _step(loop, case, config, carry, k, wind_process):
     t = jnp.asarray(k, jnp.float64) * dt
     x, obs = carry.x, carry.observer
     yd = loop.reference.derivatives(t, 4)  # (5, 4)
-    y_meas = _measure(case, x, k)
+    y_meas = _measure(case, x, carry.noise)
     source = loop.observer
     y_est = source.estimates(obs, y_meas, dt, x, loop.nominal)
     xi_hat = source.disturbance_estimate(obs)
@@ -360,6 +378,7 @@ def _step(loop, case, config, carry, k, wind_process):
         wind_state=jnp.where(advance, wind_state, carry.wind_state),
         status=jnp.where(running, new_status, carry.status),
         fail_time=jnp.where(running & (new_status != Status.OK), t, carry.fail_time),
+        noise=_noise(case, k + 1),
     )
     _, forces = plant.actuators(x, ubar)
     est_err = y_est[:3, 0:2] - plant.position_velocity(x)
@@ -475,8 +494,9 @@ def initial_state(
 ) -> LoopState:
     """The carry at $t = 0$: the case's plant state, the observer started from the
     noise-free initial measurement plus the case's estimate offsets, and the turbulence
-    state drawn from its stationary distribution. Every simulation starts here: without
-    JAX's float64 mode it raises RuntimeError (`require_x64`)."""
+    state drawn from its stationary distribution, and the measurement noise of step 0.
+    Every simulation starts here: without JAX's float64 mode it raises RuntimeError
+    (`require_x64`)."""
     require_x64()
     obs = loop.observer.init(case.plant.output(case.x0), case.observer_offset, case.yaw_offset)
     wind0 = (
@@ -490,6 +510,7 @@ def initial_state(
         wind_state=wind0,
         status=jnp.asarray(Status.OK, jnp.int32),
         fail_time=jnp.asarray(jnp.inf, jnp.float64),
+        noise=_noise(case, 0),
     )
 
 

@@ -214,6 +214,41 @@ def test_no_noise_stream_equals_zero_noise():
     assert np.max(np.abs(x["noisy"] - x["none"])) > 0
 
 
+
+def test_measurement_noise_is_the_case_stream_at_each_step():
+    """Step $k$ measures with $n_k$, the case's noise stream at index $k$: the loop, which
+    carries $n_k$ from the step before, takes bitwise the same steps as one whose step $k$ is
+    handed that draw afresh; and the draws are standard normal, white and uncorrelated across
+    the four outputs."""
+    cfg = hj.SimulationConfig(dt=1e-3, duration=0.5, log_every=10)
+    loop = hj.paper_loop()
+    case = hj.paper_case("b", noise_std=1e-3, seed=5)
+    stream = jax.random.fold_in(case.key, 0)  # the measurement noise's stream (`Case.key`)
+
+    def run(carry0):
+        def body(c, k):
+            carried, fresh = c
+            draw = jax.random.normal(jax.random.fold_in(stream, k), (4,))
+            fresh = eqx.tree_at(lambda s: s.noise, fresh, draw)
+            carried_next = hj.control_step(loop, case, cfg, carried, k, False)[0]
+            fresh_next = hj.control_step(loop, case, cfg, fresh, k, False)[0]
+            return (carried_next, fresh_next), (carried.noise, draw, carried.x, fresh.x)
+
+        return jax.lax.scan(body, (carry0, carry0), jnp.arange(cfg.n_steps))[1]
+
+    noise, draws, x_carried, x_fresh = map(np.asarray, jax.jit(run)(hj.initial_state(loop, case)))
+    np.testing.assert_array_equal(noise, draws)
+    np.testing.assert_array_equal(x_carried, x_fresh)
+    assert np.max(np.abs(x_carried[-1] - x_carried[0])) > 0
+    n = noise.shape[0]  # 500 steps x 4 outputs; 5 standard errors
+    assert np.all(np.abs(noise.mean(0)) < 5 / np.sqrt(n))
+    assert np.all(np.abs(noise.var(0) - 1.0) < 5 * np.sqrt(2 / n))
+    lag1 = [np.corrcoef(noise[:-1, i], noise[1:, i])[0, 1] for i in range(4)]
+    assert np.all(np.abs(lag1) < 5 / np.sqrt(n))
+    cross = np.corrcoef(noise.T)[np.triu_indices(4, 1)]
+    assert np.all(np.abs(cross) < 5 / np.sqrt(n))
+    assert hj.initial_state(loop, hj.paper_case("b")).noise is None  # noise-free: no stream
+
 def _plant_args_and_state(seed=0):
     case = hj.paper_case("b")
     args = hj.PlantArgs(disturbance=case.disturbance, wind=jnp.zeros(3))

@@ -1,7 +1,8 @@
 r"""Steady throughput of the Monte Carlo engine, a study taken end to end.
 
 `hj.run_cases` on one compiled group of N cases of scenario (b) with the full observer loop,
-float64, dt = 1e-3, the metrics on (the study's on-the-fly accumulators), no noise, the batch
+float64, dt = 1e-3, the metrics on (the study's on-the-fly accumulators), no noise (or
+``--noise STD``: measurement noise of that standard deviation on every output), the batch
 split over every local device: sampling the inputs, building the cases, the simulation and
 the metrics' reduction, as `hosmjax montecarlo` runs a chunk. Compilation and the per-call
 costs are taken out by differencing two horizons: each horizon's program is compiled and run
@@ -64,10 +65,17 @@ settle_time = {settle}
 m = {{dist = "uniform", low = 1.8, high = 2.2}}
 """
 
+NOISE = """
+[noise]
+std = [{std!r}, {std!r}, {std!r}, {std!r}]
+"""
 
-def _time_study(n: int, duration: float, solver: str, repeats: int, n_devices: int) -> dict:
-    study = hj.parse_study(STUDY.format(n=n, duration=duration, solver=solver,
-                                        settle=min(0.5, duration / 2)))  # fmt: skip
+
+def _time_study(
+    n: int, duration: float, solver: str, repeats: int, n_devices: int, noise: float | None
+) -> dict:
+    text = STUDY.format(n=n, duration=duration, solver=solver, settle=min(0.5, duration / 2))
+    study = hj.parse_study(text + ("" if noise is None else NOISE.format(std=float(noise))))
     idx = np.arange(n)
     t0 = time.perf_counter()
     hj.run_cases(study, idx, n, n_devices)  # compiles, then runs once
@@ -137,17 +145,19 @@ def roofline(n: int, steady_rate: float, cores: int | None = None) -> dict:
     return row
 
 
-def measure(n: int, solvers, horizons, repeats: int, n_devices: int | None = None) -> list[dict]:
+def measure(
+    n: int, solvers, horizons, repeats: int, n_devices: int | None = None, noise=None
+) -> list[dict]:
     """One row per solver: the two horizons' timings and the differenced throughput."""
     n_devices = n_devices or jax.local_device_count()
     rows = []
     for solver in solvers:
-        short, long = (_time_study(n, h, solver, repeats, n_devices) for h in horizons)
+        short, long = (_time_study(n, h, solver, repeats, n_devices, noise) for h in horizons)
         steps = long["n_steps"] - short["n_steps"]
         rate = n * steps / (long["median_s"] - short["median_s"])
         end_to_end = n * long["n_steps"] / long["median_s"]
         rows.append(dict(
-            solver=solver, n_cases=n, n_devices=n_devices, horizons=list(horizons),
+            solver=solver, n_cases=n, n_devices=n_devices, horizons=list(horizons), noise_std=noise,
             steady_case_steps_per_s=rate, end_to_end_case_steps_per_s=end_to_end,
             short=short, long=long,
         ))  # fmt: skip
@@ -166,10 +176,14 @@ def main(argv=None) -> int:
     p.add_argument("--horizons", type=float, nargs=2, default=[1.0, 5.0])
     p.add_argument("--solvers", nargs="+", default=list(hj.SOLVERS))
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--noise", type=float, default=None,
+                   help="measurement noise std on every output [m, rad] (default none)")
     p.add_argument("--out", default="experiments/benchmarks/results/montecarlo.json")
     a = p.parse_args(argv)
+    if a.noise is not None and not a.noise >= 0:
+        p.error(f"--noise must be >= 0 (m, rad); got {a.noise}")
     print(f"Monte Carlo engine, steady state ({a.horizons[1]:g} s minus {a.horizons[0]:g} s):")
-    rows = measure(a.n, a.solvers, tuple(a.horizons), a.repeats)
+    rows = measure(a.n, a.solvers, tuple(a.horizons), a.repeats, noise=a.noise)
     fast = max(rows, key=lambda r: r["steady_case_steps_per_s"])
     line = roofline(a.n, fast["steady_case_steps_per_s"])
     out = Path(a.out)

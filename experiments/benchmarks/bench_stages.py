@@ -122,7 +122,7 @@ def stages(n: int):
     def measure(i, c):
         def one(k, xi):
             case = hj.Case(x0=xi, key=k, noise_std=1e-4)
-            return xi.at[:4].add(small * sim._measure(case, xi, i))
+            return xi.at[:4].add(small * sim._measure(case, xi, sim._noise(case, i)))
 
         return jax.vmap(one)(keys, c)
 
