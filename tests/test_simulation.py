@@ -214,7 +214,6 @@ def test_no_noise_stream_equals_zero_noise():
     assert np.max(np.abs(x["noisy"] - x["none"])) > 0
 
 
-
 def test_measurement_noise_is_the_case_stream_at_each_step():
     """Step $k$ measures with $n_k$, the case's noise stream at index $k$: the loop, which
     carries $n_k$ from the step before, takes bitwise the same steps as one whose step $k$ is
@@ -248,6 +247,7 @@ def test_measurement_noise_is_the_case_stream_at_each_step():
     cross = np.corrcoef(noise.T)[np.triu_indices(4, 1)]
     assert np.all(np.abs(cross) < 5 / np.sqrt(n))
     assert hj.initial_state(loop, hj.paper_case("b")).noise is None  # noise-free: no stream
+
 
 def _plant_args_and_state(seed=0):
     case = hj.paper_case("b")

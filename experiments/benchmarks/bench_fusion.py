@@ -37,15 +37,29 @@ import hosmjax as hj
 jax.config.update("jax_enable_x64", True)  # hosmjax computes in float64
 
 
+def paper_cases(n: int, noise_std: float | None):
+    """`n` copies of the paper's case (b), each with a key (a noise stream) of its own."""
+    one = hj.stack_cases([hj.paper_case("b", noise_std=noise_std)])
+    cases = jax.tree_util.tree_map(
+        lambda a: jnp.broadcast_to(a, (n,) + a.shape[1:]) if eqx.is_array(a) else a, one
+    )
+    keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(3), i))(
+        jnp.arange(n, dtype=jnp.uint32)
+    )
+    return eqx.tree_at(lambda c: c.key, cases, keys)
+
+
+def fused_computations(text: str) -> list[str]:
+    """The fused computations of a compiled program's text, one string each."""
+    return [c for c in re.split(r"\n(?=\S)", text) if c.lstrip("%").startswith("fused")]
+
+
 def compiled_step(n: int, solver: str, noise_std: float | None) -> str:
     """The compiled text of one control step over `n` cases."""
     loop = hj.paper_loop()
     config = hj.SimulationConfig(dt=1e-3, duration=1.0, log_every=1,
                                  solver=hj.named_solver(solver))  # fmt: skip
-    one = hj.stack_cases([hj.paper_case("b", noise_std=noise_std)])
-    cases = jax.tree_util.tree_map(
-        lambda a: jnp.broadcast_to(a, (n,) + a.shape[1:]) if eqx.is_array(a) else a, one
-    )
+    cases = paper_cases(n, noise_std)
     carry = jax.vmap(lambda c: hj.initial_state(loop, c))(cases)
 
     def step(cs, cr):
@@ -57,7 +71,7 @@ def compiled_step(n: int, solver: str, noise_std: float | None) -> str:
 
 def scopes(text: str) -> tuple[int, list[dict]]:
     """The number of fused computations and one row per source scope, most repeated first."""
-    comps = [c for c in re.split(r"\n(?=\S)", text) if c.lstrip("%").startswith("fused")]
+    comps = fused_computations(text)
     per_scope = collections.defaultdict(collections.Counter)
     for i, comp in enumerate(comps):
         for m in re.finditer(r'op_name="([^"]+)"', comp):

@@ -20,29 +20,17 @@ from __future__ import annotations
 import argparse
 import functools
 import json
-import re
 import statistics
 import time
 from pathlib import Path
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
+from bench_fusion import fused_computations, paper_cases
 
 import hosmjax as hj
 
 jax.config.update("jax_enable_x64", True)  # hosmjax computes in float64
-
-
-def _cases(n: int, noise_std):
-    one = hj.stack_cases([hj.paper_case("b", noise_std=noise_std)])
-    cases = jax.tree_util.tree_map(
-        lambda a: jnp.broadcast_to(a, (n,) + a.shape[1:]) if eqx.is_array(a) else a, one
-    )
-    keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(3), i))(
-        jnp.arange(n, dtype=jnp.uint32)
-    )
-    return eqx.tree_at(lambda c: c.key, cases, keys)
 
 
 def loop_programs(n: int, steps: int, noise_std: float) -> dict:
@@ -51,7 +39,7 @@ def loop_programs(n: int, steps: int, noise_std: float) -> dict:
     config = hj.paper_config(duration=1.0)
     out = {}
     for name, std in (("no noise", None), (f"noise {noise_std:g}", noise_std)):
-        cases = _cases(n, std)
+        cases = paper_cases(n, std)
         carry0 = jax.vmap(lambda c: hj.initial_state(loop, c))(cases)
 
         @functools.partial(jax.jit, compiler_options=hj.backend_compiler_options())
@@ -128,8 +116,7 @@ def _interleaved(programs: dict, rounds: int) -> dict:
 
 def erfinv_fusions(program, carry) -> int:
     """Fused computations of the compiled program that evaluate `erf_inv`."""
-    text = program.lower(carry).compile().as_text()
-    return sum("erf_inv" in c for c in re.split(r"\n(?=\S)", text) if "fused" in c[:200])
+    return sum("erf_inv" in c for c in fused_computations(program.lower(carry).compile().as_text()))
 
 
 def main(argv=None) -> int:
