@@ -43,6 +43,9 @@ switch_time = 0.3
 estimate_scale = {grid = [1.0, 200.0]}
 """
 CHUNK = 2
+# the workers load the programs the test process compiled from the run's compilation cache
+# (conftest.py); without one they keep their own in the study's directory
+CACHE = os.environ.get("JAX_COMPILATION_CACHE_DIR")
 
 
 @pytest.fixture(scope="module")
@@ -71,7 +74,7 @@ def _same(ds, ref):
 def test_two_workers_give_the_single_process_dataset(reference, client, tmp_path):
     rows = []
     ds = run_study_dask(hj.parse_study(STUDY), tmp_path / "run", client, chunk_size=CHUNK,
-                        on_chunk=rows.append)  # fmt: skip
+                        on_chunk=rows.append, compile_cache=CACHE)  # fmt: skip
     _same(ds, reference)
     assert np.any(ds.status.values != 0) and np.any(ds.status.values == 0)  # both kinds
     assert len(rows) == 6 and all(r["computed"] for r in rows)
@@ -81,10 +84,11 @@ def test_two_workers_give_the_single_process_dataset(reference, client, tmp_path
     assert not list((tmp_path / "run" / "chunks").glob("*.partial"))
     # a finished study is returned as it is; a resumed one computes nothing again
     again = run_study_dask(hj.parse_study(STUDY), tmp_path / "run", client, chunk_size=CHUNK,
-                           resume=True)  # fmt: skip
+                           resume=True, compile_cache=CACHE)  # fmt: skip
     _same(again, reference)
 
 
+@pytest.mark.slow  # a second cluster of two workers, each starting JAX
 def test_a_worker_killed_mid_study_and_the_study_finishes(reference, tmp_path):
     """SIGKILL one of two workers once the first chunk is written: Dask reruns its task on
     the other worker (or on the nanny's restart), the study finishes with the
@@ -107,7 +111,7 @@ def test_a_worker_killed_mid_study_and_the_study_finishes(reference, tmp_path):
         killer = threading.Thread(target=kill_when_started, daemon=True)
         killer.start()
         ds = run_study_dask(hj.parse_study(STUDY), out, c, chunk_size=CHUNK,
-                            on_chunk=writes.append)  # fmt: skip
+                            on_chunk=writes.append, compile_cache=CACHE)  # fmt: skip
         killer.join(timeout=5)
         after = set(c.run(os.getpid).values())
     assert killed and killed[0] < 6  # killed while chunks were left
@@ -136,7 +140,7 @@ def test_an_interrupted_client_resumes_on_one_machine(reference, client, tmp_pat
 
     with pytest.raises(KeyboardInterrupt):
         run_study_dask(hj.parse_study(STUDY), out, client, chunk_size=CHUNK,
-                       on_chunk=stop_after_two)  # fmt: skip
+                       on_chunk=stop_after_two, compile_cache=CACHE)  # fmt: skip
     assert not (out / "results.nc").exists()
     done_before = len(list((out / "chunks").glob("cases_*.nc")))
     assert 2 <= done_before <= 6

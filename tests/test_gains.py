@@ -145,11 +145,12 @@ def test_loop_gains_build_the_same_loop_as_apply():
     base = hj.paper_loop()
     case = hj.paper_case("b")
     cfg = hj.SimulationConfig(dt=1e-3, duration=0.2, log_every=10)
+    run = jax.jit(hj.simulate, static_argnums=2)  # one program for loops of one structure
     for g in (hj.TunableGains.paper(), hj.TunableGains.paper().per_axis()):
         flat, unravel = jax.flatten_util.ravel_pytree(g)
         g = unravel(flat + jnp.asarray(rng.normal(scale=0.2, size=flat.shape)))
-        a = hj.simulate(g.apply(base), case, cfg)
-        b = hj.simulate(hj.loop_from_gains(base, hj.loop_gains(g)), case, cfg)
+        a = run(g.apply(base), case, cfg)
+        b = run(hj.loop_from_gains(base, hj.loop_gains(g)), case, cfg)
         np.testing.assert_array_equal(a.trajectory.state, b.trajectory.state)
         # a record read back gives the same values to the last bits of the log coordinates
         values = hj.loop_gains(json.loads(json.dumps(g.to_dict())))

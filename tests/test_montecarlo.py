@@ -105,9 +105,7 @@ def interrupt_when(cmd, env, ready, timeout=600.0):
 def _env(tmp, devices=1):
     env = dict(os.environ)
     env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
-    env["JAX_COMPILATION_CACHE_DIR"] = str(tmp / "jax_cache")
-    env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
-    env["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "0"
+    # the run's compilation cache (conftest.py) comes with os.environ
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
     return env
 
@@ -350,6 +348,7 @@ def test_report_table_and_plots(reference, capsys):
     assert all(Path(p).exists() for p in paths)
 
 
+@pytest.mark.slow  # a command and its two Dask workers, each compiling the chunk program
 def test_command_line_on_a_local_dask_cluster(reference, tmp_path):
     """`hosmjax montecarlo --cluster local:2`: the chunks run as tasks of two Dask worker
     processes and the merged dataset is the single-process one."""

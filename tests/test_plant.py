@@ -117,35 +117,35 @@ def test_own_plant_through_the_loop_and_run_study(tmp_path):
     """A plant of one's own (`ActuatorLoss`) runs through `simulate` and `run_study(plant=)`:
     at full efficiency it gives the built-in quadrotor's results to rounding (it steps the
     state array, not the quadrotor's tuple form), and the sampled true parameters reach it;
-    at 60 % efficiency the same sampled cases give other, finite metrics."""
+    at 60 % efficiency the same case gives another, finite trajectory (one program for
+    both: the efficiency is an array of the plant)."""
     study = hj.parse_study(STUDY)
     ref = hj.run_study(study, tmp_path / "ref", chunk_size=4)
 
-    def loss(efficiency):
-        def plant(quadrotor, inputs):
-            return ActuatorLoss(inner=quadrotor, efficiency=jnp.asarray(efficiency))
+    def plant(quadrotor, inputs):
+        return ActuatorLoss(inner=quadrotor, efficiency=jnp.asarray(1.0))
 
-        return plant
-
-    full = hj.run_study(study, tmp_path / "full", chunk_size=4, plant=loss(1.0))
-    weak = hj.run_study(study, tmp_path / "weak", chunk_size=4, plant=loss(0.6))
+    full = hj.run_study(study, tmp_path / "full", chunk_size=4, plant=plant)
     names = ("tracking_rms_position", "rotor_force_tv", "peak_tilt")
     for name in names:
         assert name in ref, list(ref.data_vars)
         np.testing.assert_allclose(full[name], ref[name], rtol=1e-9, atol=1e-12)
-        assert np.all(np.isfinite(weak[name]))
-        assert not np.allclose(weak[name], ref[name], rtol=1e-3), name
-    np.testing.assert_array_equal(weak["status"], 0)
-    np.testing.assert_array_equal(ref["plant.m"], weak["plant.m"])  # the same sampled cases
+    np.testing.assert_array_equal(ref["plant.m"], full["plant.m"])  # the same sampled cases
     assert np.ptp(ref["plant.m"].values) > 0
 
     # one case through `simulate`, with the plant in the Case
     case = hj.paper_case("b")
-    own_plant = ActuatorLoss(inner=case.plant, efficiency=jnp.asarray(1.0))
-    own = dataclasses.replace(case, plant=own_plant)
     cfg = hj.SimulationConfig(dt=2e-3, duration=0.4, log_every=10)
     run = jax.jit(hj.simulate, static_argnums=2)
-    a, b = run(hj.paper_loop(), case, cfg), run(hj.paper_loop(), own, cfg)
+
+    def own(efficiency):
+        plant = ActuatorLoss(inner=case.plant, efficiency=jnp.asarray(efficiency))
+        return run(hj.paper_loop(), dataclasses.replace(case, plant=plant), cfg)
+
+    a, b, weak = run(hj.paper_loop(), case, cfg), own(1.0), own(0.6)
     np.testing.assert_allclose(b.trajectory.state, a.trajectory.state, rtol=0, atol=1e-10)
+    assert int(weak.status) == 0 and np.all(np.isfinite(weak.trajectory.state))
+    gap = np.abs(np.asarray(weak.trajectory.state) - np.asarray(a.trajectory.state)).max()
+    assert gap > 1e-2, gap  # the lost efficiency reaches the dynamics (0.24 here)
     with pytest.raises(ValueError, match="Case.x0 must have 14 entries"):
         hj.Case(plant=case.plant, x0=jnp.zeros(13))

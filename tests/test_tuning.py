@@ -2,7 +2,10 @@
 gradient against central differences, the alpha-order blend, the three optimisers (the exact
 training objective never rises across accepted gradient steps), and the tuning file."""
 
+import contextlib
 import json
+import logging
+import re
 
 import equinox as eqx
 import jax
@@ -70,6 +73,31 @@ def test_study_batch_joins_both_readings_and_splits_evenly():
     assert config.log_every == 1 and config.dt == 1e-3
     with pytest.raises(ValueError, match="cannot be split evenly"):
         hj.split_indices(study, 7)
+
+
+def _probe(x):
+    return x + 1.0
+
+
+@contextlib.contextmanager
+def _compilations():
+    """The names of the programs XLA compiles inside the block (`jax_log_compiles` logs every
+    compilation, a load from the compilation cache included), in order."""
+    names = []
+
+    class Log(logging.Handler):
+        def emit(self, record):
+            m = re.search(r"Finished XLA compilation of jit\((\w+)\)", record.getMessage())
+            if m:
+                names.append(m.group(1))
+
+    handler, logger = Log(), logging.getLogger("jax")
+    logger.addHandler(handler)
+    try:
+        with jax.log_compiles(True):
+            yield names
+    finally:
+        logger.removeHandler(handler)
 
 
 @pytest.fixture(scope="module")
@@ -185,6 +213,7 @@ print("ok")
 """
 
 
+@pytest.mark.slow  # compiles every tuning program twice, for one device and for two
 def test_sharded_batches_give_the_unsharded_objective_and_gradients(tmp_path):
     """Batches laid out over two host devices (`shard_cases`, what `tuning_problem` does)
     give the exact objective and the per-case gradients of the same batch on one device,
@@ -367,20 +396,39 @@ def test_gradient_tuning_never_raises_the_exact_training_objective(small_problem
     cases, cfg, weights = small_problem
     tuner = hj.Tuner(base=hj.paper_loop(), config=cfg, weights=weights, segment=50)
     paper = hj.TunableGains.paper()
-    best, history = hj.tune_gradient(tuner, paper, cases, cases, steps=3)
+    with _compilations() as compiled:
+        jax.jit(_probe)(jnp.zeros(3))  # a program compiled here: the log is read
+        best, history = hj.tune_gradient(tuner, paper, cases, cases, steps=3,
+                                         callback=lambda row: compiled.append("|"))  # fmt: skip
     exact = eqx.filter_jit(tuner.exact_loss)
     train = [r["train"] for r in history]
     assert np.all(np.diff(train) <= 0.0), train
     assert train[-1] < train[0]
     accepted = [r for r in history[1:] if r["accepted"]]
     assert accepted, history
-    # the blend runs too, its weight a convex one
-    _, hist_blend = hj.tune_gradient(tuner, paper, cases, cases, steps=2, estimator="blend")
+    valid = [r["valid"] for r in history if "valid" in r]
+    assert float(exact(best, cases)) == pytest.approx(min(valid), rel=1e-12)
+    # each program is compiled by the first iteration at the latest (the second "|" is its
+    # record; the other tests of this file may have compiled them already) and never again:
+    # the iterate, the optimiser's state and the gradient are fed back in the placement and
+    # types they were compiled for
+    assert compiled[0] == "_probe" and compiled.count("|") == len(history), compiled
+    marks = [i for i, n in enumerate(compiled) if n == "|"]
+    again = [n for n in compiled[marks[1] :] if n.endswith("_program")]
+    assert not again, compiled
+
+
+@pytest.mark.slow  # a second set of programs: the zeroth-order estimate and the blend
+def test_blended_gradient_tuning_never_raises_the_exact_training_objective(small_problem):
+    """The alpha-order blend of first- and zeroth-order estimates: its weight a convex one,
+    and the exact training objective never rises across its accepted steps either."""
+    cases, cfg, weights = small_problem
+    tuner = hj.Tuner(base=hj.paper_loop(), config=cfg, weights=weights, segment=50)
+    _, hist_blend = hj.tune_gradient(tuner, hj.TunableGains.paper(), cases, cases, steps=2,
+                                     estimator="blend")  # fmt: skip
     for r in hist_blend[1:]:
         assert 0.0 <= r["alpha"] <= 1.0
     assert np.all(np.diff([r["train"] for r in hist_blend]) <= 0.0)
-    valid = [r["valid"] for r in history if "valid" in r]
-    assert float(exact(best, cases)) == pytest.approx(min(valid), rel=1e-12)
 
 
 def test_a_failing_first_order_gradient_is_reused_and_backed_off(small_problem):
