@@ -1,9 +1,13 @@
 """What the tests that run whole studies share: their small study files (3-4 cases of 1 s at
 dt = 2 ms under scenario (b), the true mass sampled, no traces logged) and a plant of one's
-own (`ActuatorLoss`)."""
+own (`ActuatorLoss`); and a record of the programs compiled in a block."""
 
+import contextlib
+import logging
+import re
 from typing import ClassVar
 
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
@@ -84,3 +88,24 @@ class ActuatorLoss(hj.AbstractPlant):
 
     def default_state(self):
         return self.inner.default_state()
+
+
+@contextlib.contextmanager
+def compilations():
+    """The names of the programs XLA compiles inside the block (`jax_log_compiles` logs every
+    compilation, a load from the compilation cache included), in order."""
+    names = []
+
+    class Log(logging.Handler):
+        def emit(self, record):
+            m = re.search(r"Finished XLA compilation of jit\((\w+)\)", record.getMessage())
+            if m:
+                names.append(m.group(1))
+
+    handler, logger = Log(), logging.getLogger("jax")
+    logger.addHandler(handler)
+    try:
+        with jax.log_compiles(True):
+            yield names
+    finally:
+        logger.removeHandler(handler)

@@ -2,10 +2,7 @@
 gradient against central differences, the alpha-order blend, the three optimisers (the exact
 training objective never rises across accepted gradient steps), and the tuning file."""
 
-import contextlib
 import json
-import logging
-import re
 
 import equinox as eqx
 import jax
@@ -14,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
+from small_studies import compilations
 
 import hosmjax as hj
 from hosmjax import parse_tuning
@@ -77,27 +75,6 @@ def test_study_batch_joins_both_readings_and_splits_evenly():
 
 def _probe(x):
     return x + 1.0
-
-
-@contextlib.contextmanager
-def _compilations():
-    """The names of the programs XLA compiles inside the block (`jax_log_compiles` logs every
-    compilation, a load from the compilation cache included), in order."""
-    names = []
-
-    class Log(logging.Handler):
-        def emit(self, record):
-            m = re.search(r"Finished XLA compilation of jit\((\w+)\)", record.getMessage())
-            if m:
-                names.append(m.group(1))
-
-    handler, logger = Log(), logging.getLogger("jax")
-    logger.addHandler(handler)
-    try:
-        with jax.log_compiles(True):
-            yield names
-    finally:
-        logger.removeHandler(handler)
 
 
 @pytest.fixture(scope="module")
@@ -191,19 +168,12 @@ for k in ("values", "rows", "chattering", "chattering_rows"):
 
 # tuning over the sharded batch compiles each program once: the iterate, the optimiser's
 # state and the gradient coming back from a sharded program are fed back without a new
-# compilation (`jax_log_compiles` logs every compilation)
-import logging, re
-compiled = []
-class Log(logging.Handler):
-    def emit(self, record):
-        m = re.search(r"Finished XLA compilation of jit\\((\\w+)\\)", record.getMessage())
-        if m:
-            compiled.append(m.group(1))
-logging.getLogger("jax").addHandler(Log())
-jax.config.update("jax_log_compiles", True)
+# compilation
+from tests.small_studies import compilations
 marks = []
-_, history = hj.tune_gradient(tuner, hj.TunableGains.paper(), sharded, sharded, steps=3,
-                              callback=lambda row: marks.append(len(compiled)))
+with compilations() as compiled:
+    _, history = hj.tune_gradient(tuner, hj.TunableGains.paper(), sharded, sharded, steps=3,
+                                  callback=lambda row: marks.append(len(compiled)))
 assert [r["accepted"] for r in history[1:3]] == [True, True], history
 first = [n for n in compiled[: marks[1]] if n.endswith("_program")]
 assert {"_estimate_program", "_update_program", "_exact_program"} <= set(first), first
@@ -396,7 +366,7 @@ def test_gradient_tuning_never_raises_the_exact_training_objective(small_problem
     cases, cfg, weights = small_problem
     tuner = hj.Tuner(base=hj.paper_loop(), config=cfg, weights=weights, segment=50)
     paper = hj.TunableGains.paper()
-    with _compilations() as compiled:
+    with compilations() as compiled:
         jax.jit(_probe)(jnp.zeros(3))  # a program compiled here: the log is read
         best, history = hj.tune_gradient(tuner, paper, cases, cases, steps=3,
                                          callback=lambda row: compiled.append("|"))  # fmt: skip
