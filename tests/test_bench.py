@@ -10,7 +10,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
-@pytest.mark.slow
+@pytest.mark.slow  # a benchmark process compiling the full loop and its bounds
 def test_bench_quick_writes_the_table(tmp_path):
     out = tmp_path / "suite.json"
     cmd = [sys.executable, "-m", "hosmjax", "bench", "--quick", "--out", str(out),

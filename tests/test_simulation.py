@@ -66,7 +66,7 @@ def test_true_state_error_follows_linear_dynamics_first_order_in_dt():
     assert dev3 < 2e-3 * scale
 
 
-@pytest.mark.slow
+@pytest.mark.slow  # ten times the steps of the dt = 1e-3 test
 def test_true_state_error_dynamics_at_1e_4():
     dev3, _ = _deviation(1e-3)
     dev4, _ = _deviation(1e-4)

@@ -198,7 +198,7 @@ def test_sharded_batches_give_the_unsharded_objective_and_gradients(tmp_path):
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-3000:]
 
 
-@pytest.mark.slow
+@pytest.mark.slow  # the gradient compiled twice, in both modes
 def test_reverse_mode_equals_forward_mode(small_problem):
     cases, cfg, weights = small_problem
     params, frozen = eqx.partition(hj.TunableGains.paper(), hj.tune_mask())
