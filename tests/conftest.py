@@ -1,10 +1,10 @@
 """Test configuration: float64 and strict dtype promotion for every test, and one persistent
 compilation cache for the whole run.
 
-Compilation is most of the suite's time, and many tests compile a program that another
-process of the same run has already compiled: the worker processes of a Dask cluster, a
-command interrupted and then resumed, the two readings of a study run by two commands. One
-JAX compilation cache, in a temporary directory made by the first process of the run (the
+Compilation is most of the suite's time, and some tests compile a program that another
+process of the same run has already compiled: the Dask workers of the cluster tests compile
+the reference study's chunk program, a resumed command the interrupted one's. One JAX
+compilation cache, in a temporary directory made by the first process of the run (the
 pytest-xdist controller, or pytest itself without workers) and removed when it exits, lets
 every later process load such a program instead of compiling it again. The environment
 carries the directory to the worker processes and to the commands the tests start. A loaded
