@@ -9,11 +9,7 @@ pytest-xdist controller, or pytest itself without workers) and removed when it e
 every later process load such a program instead of compiling it again. The environment
 carries the directory to the worker processes and to the commands the tests start. A loaded
 program is the one that was compiled, so no result changes; JAX still logs each load as a
-compilation, so the tests that count compilations count the same.
-
-The files whose tests take longest are collected first: pytest-xdist (`--dist loadfile`)
-hands the files to its workers in collection order, and a long file handed out last would
-end the run alone on one core."""
+compilation, so the tests that count compilations count the same."""
 
 import atexit
 import os
@@ -33,13 +29,3 @@ jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_dtype_promotion", "strict")
 jax.config.update("jax_compilation_cache_dir", os.environ[_CACHE])
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-
-# by their time in the default run on two cores, longest first; the other files follow
-# in their usual order
-_LONGEST_FIRST = ("test_tuning.py", "test_simulation.py", "test_montecarlo.py",
-                  "test_sources.py", "test_paper_figures.py")  # fmt: skip
-
-
-def pytest_collection_modifyitems(config, items):
-    rank = {name: i for i, name in enumerate(_LONGEST_FIRST)}
-    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # a stable sort
