@@ -366,10 +366,12 @@ def test_gradient_tuning_never_raises_the_exact_training_objective(small_problem
     cases, cfg, weights = small_problem
     tuner = hj.Tuner(base=hj.paper_loop(), config=cfg, weights=weights, segment=50)
     paper = hj.TunableGains.paper()
+    marks = []
     with compilations() as compiled:
         jax.jit(_probe)(jnp.zeros(3))  # a program compiled here: the log is read
-        best, history = hj.tune_gradient(tuner, paper, cases, cases, steps=3,
-                                         callback=lambda row: compiled.append("|"))  # fmt: skip
+        best, history = hj.tune_gradient(
+            tuner, paper, cases, cases, steps=3, callback=lambda row: marks.append(len(compiled))
+        )
     exact = eqx.filter_jit(tuner.exact_loss)
     train = [r["train"] for r in history]
     assert np.all(np.diff(train) <= 0.0), train
@@ -378,12 +380,11 @@ def test_gradient_tuning_never_raises_the_exact_training_objective(small_problem
     assert accepted, history
     valid = [r["valid"] for r in history if "valid" in r]
     assert float(exact(best, cases)) == pytest.approx(min(valid), rel=1e-12)
-    # each program is compiled by the first iteration at the latest (the second "|" is its
-    # record; the other tests of this file may have compiled them already) and never again:
-    # the iterate, the optimiser's state and the gradient are fed back in the placement and
+    # each program is compiled by the first iteration at the latest (`marks[1]`, its record;
+    # the other tests of this file may have compiled them already) and never again: the
+    # iterate, the optimiser's state and the gradient are fed back in the placement and
     # types they were compiled for
-    assert compiled[0] == "_probe" and compiled.count("|") == len(history), compiled
-    marks = [i for i, n in enumerate(compiled) if n == "|"]
+    assert "_probe" in compiled[: marks[0]] and len(marks) == len(history), (compiled, marks)
     again = [n for n in compiled[marks[1] :] if n.endswith("_program")]
     assert not again, compiled
 
