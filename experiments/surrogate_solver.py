@@ -27,8 +27,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import statistics
-import time
+import sys
 from pathlib import Path
 
 import hosmjax as hj
@@ -44,21 +43,16 @@ import numpy as np  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)  # hosmjax computes in float64
 
+sys.path.insert(0, str(Path(__file__).resolve().parent / "benchmarks"))
+from timing import compile_and_time  # noqa: E402  (experiments/benchmarks/timing.py)
+
 SOLVERS = {"rk4": None, "unrolled_rk4": hj.UnrolledRK4, "euler": diffrax.Euler,
            "midpoint": diffrax.Midpoint, "heun": diffrax.Heun}  # fmt: skip
 
 
 def _timed(fn, *args, repeats: int):
-    t0 = time.perf_counter()
-    compiled = jax.jit(fn, compiler_options=hj.backend_compiler_options()).lower(*args).compile()
-    compile_s = time.perf_counter() - t0
-    jax.block_until_ready(compiled(*args))
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(compiled(*args))
-        times.append(time.perf_counter() - t0)
-    return compiled, statistics.median(times), compile_s
+    return compile_and_time(fn, *args, repeats=repeats,
+                            compiler_options=hj.backend_compiler_options())  # fmt: skip
 
 
 def _cos(a, b) -> float:

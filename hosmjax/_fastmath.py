@@ -155,10 +155,10 @@ def cbrt(x: Float[ArrayLike, "*shape"]) -> Float[Array, "*shape"]:
 
     Method of fdlibm's `cbrt` (FreeBSD `s_cbrt.c`, whose constants are used): an estimate
     from the exponent bits divided by 3, a degree-4 polynomial to about 23 bits, rounded so
-    that its square is exact, and one Newton step; error below 0.667 ulp (tested against
-    NumPy to 1 ulp; zeros, infinities and NaN give themselves; subnormal inputs give a signed
-    zero, as XLA's `cbrt`, since XLA's CPU arithmetic reads them as zero). The derivative is
-    $\tfrac13 x^{-2/3}$, as for `jnp.cbrt`."""
+    that its square is exact, and one Newton step; error below 0.667 ulp (tested to 1 ulp
+    against a 100-bit reference; zeros, infinities and NaN give themselves; subnormal inputs
+    give a signed zero, as XLA's `cbrt`, since XLA's CPU arithmetic reads them as zero). The
+    derivative is $\tfrac13 x^{-2/3}$, as for `jnp.cbrt`."""
     x = jnp.asarray(x)
     if x.dtype != jnp.float64:
         return jnp.cbrt(x)

@@ -1,8 +1,9 @@
-"""The vectorizable sine, cosine and cube root: accuracy in ulp against NumPy, derivatives,
-edge cases."""
+"""The vectorizable sine, cosine and cube root: accuracy in ulp (against NumPy for the sine
+and cosine, a 100-bit reference for the cube root), derivatives, edge cases."""
 
 import jax
 import jax.numpy as jnp
+import mpmath
 import numpy as np
 import pytest
 
@@ -49,14 +50,24 @@ def test_dtype_preserved():
 _TINY = np.finfo(np.float64).tiny  # smallest normal
 
 
-def test_cbrt_within_one_ulp_of_numpy_over_every_exponent():
+def _cbrt_power(x, k: int):
+    r"""$\operatorname{sign}(x)^k |x|^{k/3}$ in 100-bit arithmetic, rounded once to float64: a
+    reference independent of the libm at hand (NumPy's `cbrt` is itself 3 ulp off on some
+    CPUs, where it takes a SIMD path)."""
+    with mpmath.workprec(100):
+        return np.array([float(mpmath.cbrt(mpmath.mpf(v)) ** k) if v >= 0
+                         else float((-mpmath.cbrt(mpmath.mpf(-v))) ** k)
+                         for v in np.asarray(x)])  # fmt: skip
+
+
+def test_cbrt_within_one_ulp_over_every_exponent():
     rng = np.random.default_rng(1)
     n = 200_000
     x = rng.uniform(-1.0, 1.0, n) * 2.0 ** rng.integers(-1021, 1024, n)
     x = x[np.abs(x) >= _TINY]  # normal numbers; subnormals are below
     x = np.concatenate([x, rng.uniform(0.0, 10.0, 50_000), [1.0, 8.0, -27.0, 1e300, _TINY]])
     got = np.asarray(jax.jit(cbrt)(jnp.asarray(x)))
-    assert _ulp_error(got, np.cbrt(x)) <= 1.0
+    assert _ulp_error(got, _cbrt_power(x, 1)) <= 1.0
     np.testing.assert_array_equal(got[-5:-1], [1.0, 2.0, -3.0, 1e100])
 
 
@@ -71,7 +82,8 @@ def test_cbrt_special_values_match_xla():
 def test_cbrt_derivative_is_one_third_x_to_the_minus_two_thirds():
     x = jnp.asarray([0.001, 0.5, 2.0, 30.0, -8.0])
     d = jax.vmap(jax.grad(cbrt))(x)
-    np.testing.assert_allclose(d, np.cbrt(np.asarray(x)) ** -2 / 3.0, rtol=4e-16)
+    # cbrt to 0.667 ulp, then a square, a quotient and a third: a few ulp (eps = 2.2e-16)
+    np.testing.assert_allclose(d, _cbrt_power(x, -2) / 3.0, rtol=5 * 2.2e-16)
     d2 = jax.vmap(jax.grad(jax.grad(cbrt)))(x)  # (x^(1/3))'' = -2/9 x^(-5/3)
-    np.testing.assert_allclose(d2, -2.0 / 9.0 * np.cbrt(np.asarray(x)) ** -5, rtol=1e-15)
+    np.testing.assert_allclose(d2, -2.0 / 9.0 * _cbrt_power(x, -5), rtol=10 * 2.2e-16)
     assert cbrt(jnp.asarray(0.3)).dtype == jnp.float64

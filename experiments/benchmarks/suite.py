@@ -58,6 +58,8 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(HERE.parents[1]))
 
+from timing import compile_and_time  # noqa: E402  (experiments/benchmarks/timing.py)
+
 
 # --------------------------------------------------------------------------------------
 # 1. The loop
@@ -261,17 +263,9 @@ def bench_tuning(n_cases, duration, repeats, modes=("reverse", "forward")):
     rows = {}
 
     def measure(name, fn, *args):
-        t0 = time.perf_counter()
-        compiled = jax.jit(fn, compiler_options=options).lower(*args).compile()
-        compile_s = time.perf_counter() - t0
+        compiled, med, compile_s = compile_and_time(fn, *args, repeats=repeats,
+                                                    compiler_options=options)  # fmt: skip
         mem = compiled.memory_analysis()
-        jax.block_until_ready(compiled(*args))
-        times = []
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            jax.block_until_ready(compiled(*args))
-            times.append(time.perf_counter() - t0)
-        med = statistics.median(times)
         est = (mem.temp_size_in_bytes + mem.argument_size_in_bytes + mem.output_size_in_bytes)
         rows[name] = dict(median_s=med, compile_s=compile_s, ns_per_case_step=1e9 * med / steps,
                           xla_memory_mib=est / 2**20)  # fmt: skip
