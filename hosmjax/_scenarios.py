@@ -20,6 +20,7 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import ArrayLike
 
 from ._controller import FeedbackLinearization
@@ -176,10 +177,20 @@ def paper_config(
 
 
 def stack_cases(cases: list[Case]) -> Case:
-    """Stack cases of the same structure into one batched `Case` (leading axis)."""
+    """Stack cases of the same structure into one batched `Case` (leading axis).
+
+    Concrete leaves are stacked on the host (NumPy: an exact copy; `jnp.stack` compiles one
+    program per leaf shape and batch size, seconds each for a thousand cases); traced and
+    weakly typed leaves with `jnp.stack`, which keeps their weak type."""
     arrays = [eqx.filter(c, eqx.is_array) for c in cases]
     static = eqx.filter(cases[0], eqx.is_array, inverse=True)
-    stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *arrays)
+
+    def stack(*xs):
+        if any(isinstance(x, jax.core.Tracer) or getattr(x, "weak_type", False) for x in xs):
+            return jnp.stack(xs)
+        return jnp.asarray(np.stack([np.asarray(x) for x in xs]))
+
+    stacked = jax.tree_util.tree_map(stack, *arrays)
     return eqx.combine(stacked, static)
 
 

@@ -584,8 +584,13 @@ def _combine(template, frozen, v) -> TunableGains:
     return eqx.combine(jax.flatten_util.ravel_pytree(template)[1](v), frozen)
 
 
-def _exact_program(tuner, template, frozen, v, cases):
-    return tuner.exact_loss(_combine(template, frozen, v), cases)
+def _case_values_program(tuner, template, frozen, v, cases):
+    """The exact loop's per-case objectives (`inf` where not finite), the batch objective
+    (`inf` where not finite) and the mean chattering of design `v`: the one exact evaluation
+    of every method (start, line-search bookkeeping, validation), compiled once per batch
+    shape."""
+    j, tv = tuner.exact_objectives(_combine(template, frozen, v), cases, batched=False)
+    return j, _finite(tuner.batch(j, tv)), jnp.mean(tv)
 
 
 def _population_program(tuner, template, frozen, rows, cases):
@@ -665,11 +670,6 @@ def _update_program(tuner, template, frozen, opt, v, state, g, value, cases, inv
     return v + step, state, ls.value / inv, ls.info.num_linesearch_steps, ls.learning_rate
 
 
-def _case_values_program(tuner, template, frozen, v, cases):
-    j, tv = tuner.exact_objectives(_combine(template, frozen, v), cases, batched=False)
-    return j, tuner.batch(j, tv), jnp.mean(tv)
-
-
 @functools.cache
 def _compiled(program):
     return eqx.filter_jit(program, compiler_options=backend_compiler_options())
@@ -739,7 +739,7 @@ class _Evaluator:
     def exact(self, v, valid=False) -> float:
         cases = self.valid if valid else self.train
         self.sims += _n(cases) / self.n_train
-        return float(self.run(_exact_program, jnp.asarray(v), cases))
+        return float(self.run(_case_values_program, jnp.asarray(v), cases)[1])
 
     def population(self, rows) -> np.ndarray:
         rows = np.asarray(rows, np.float64)

@@ -56,7 +56,10 @@ class Settings:
 
 
 FULL = Settings()
-QUICK = Settings(duration=3.0, log_every=20, fullrate_duration=1.0, quick=True)
+QUICK = Settings(duration=3.0, log_every=20, fullrate_duration=3.0, quick=True)
+"""The quick settings: 3 s for every batch, so that the full-rate batch of the HOSM loop and
+the estimation batch (the same cases up to the first switch or the horizon) are one compiled
+program."""
 
 MAIN_CASES = (
     # (dataset name, scenario, reading, noisy)

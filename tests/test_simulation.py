@@ -73,29 +73,36 @@ def test_true_state_error_dynamics_at_1e_4():
     assert 0.85 < np.log10(dev3 / dev4) < 1.15
 
 
-def _perturbed_cases(n, seed=0, singular=None):
+def _perturbed_cases(n, seed=0):
     rng = np.random.default_rng(seed)
     cases = []
-    for i in range(n):
+    for _ in range(n):
         params = hj.QuadrotorParams(
             m=2.0 * (1 + 0.1 * rng.uniform(-1, 1)),
             Ix=1.2416 * (1 + 0.2 * rng.uniform(-1, 1)),
             Iy=1.2416 * (1 + 0.2 * rng.uniform(-1, 1)),
             Iz=1.2416 * (1 + 0.2 * rng.uniform(-1, 1)),
         )
-        case = hj.paper_case("c", params=params)
-        if i == singular:
-            case = eqx.tree_at(lambda c: c.x0, case, case.x0.at[12].set(0.0))
-        cases.append(case)
+        cases.append(hj.paper_case("c", params=params))
     return hj.stack_cases(cases)
 
 
-def test_batch_of_1024_with_one_singular_case():
-    cfg = hj.SimulationConfig(dt=1e-3, duration=0.2, log_every=20)
+_CFG = hj.SimulationConfig(dt=1e-3, duration=0.2, log_every=20)
+
+
+@pytest.fixture(scope="module")
+def batch_1024():
+    """1024 perturbed cases and their batch run (one compiled program for both tests)."""
+    cases = _perturbed_cases(1024)
+    return cases, hj.simulate_batch(hj.paper_loop(), cases, _CFG)
+
+
+def test_batch_of_1024_with_one_singular_case(batch_1024):
     bad = 17
     loop = hj.paper_loop()
-    with_bad = hj.simulate_batch(loop, _perturbed_cases(1024, singular=bad), cfg)
-    clean = hj.simulate_batch(loop, _perturbed_cases(1024), cfg)
+    cases, clean = batch_1024
+    x0_bad = cases.x0.at[bad, 12].set(0.0)  # zero thrust: the decoupling matrix is singular
+    with_bad = hj.simulate_batch(loop, eqx.tree_at(lambda c: c.x0, cases, x0_bad), _CFG)
     status = np.asarray(with_bad.status)
     assert status[bad] == hj.Status.SINGULAR
     assert float(with_bad.fail_time[bad]) == 0.0
@@ -107,19 +114,16 @@ def test_batch_of_1024_with_one_singular_case():
         assert np.all(np.isfinite(a)), name
         np.testing.assert_array_equal(a[others], b[others])
     # the failed case is frozen at its initial state
-    x0_bad = _perturbed_cases(1024, singular=bad).x0[bad]
-    np.testing.assert_array_equal(with_bad.final.x[bad], x0_bad)
+    np.testing.assert_array_equal(with_bad.final.x[bad], x0_bad[bad])
 
 
-def test_vmap_matches_one_case_at_a_time():
-    cfg = hj.SimulationConfig(dt=1e-3, duration=0.2, log_every=20)
+def test_vmap_matches_one_case_at_a_time(batch_1024):
     loop = hj.paper_loop()
-    cases = _perturbed_cases(3, seed=5)
-    batch = hj.simulate_batch(loop, cases, cfg)
+    cases, batch = batch_1024
     single = jax.jit(hj.simulate, static_argnums=2)
-    for i in range(3):
+    for i in (0, 511, 1023):
         case_i = jax.tree_util.tree_map(lambda a, i=i: a[i], cases)
-        one = single(loop, case_i, cfg)
+        one = single(loop, case_i, _CFG)
         np.testing.assert_allclose(
             batch.trajectory.state[i], one.trajectory.state, rtol=1e-12, atol=1e-12
         )

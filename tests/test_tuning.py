@@ -176,7 +176,7 @@ with compilations() as compiled:
                                   callback=lambda row: marks.append(len(compiled)))
 assert [r["accepted"] for r in history[1:3]] == [True, True], history
 first = [n for n in compiled[: marks[1]] if n.endswith("_program")]
-assert {"_estimate_program", "_update_program", "_exact_program"} <= set(first), first
+assert {"_estimate_program", "_update_program", "_case_values_program"} <= set(first), first
 again = [n for n in compiled[marks[1]:] if n.endswith("_program")]
 assert not again, again
 print("ok")
