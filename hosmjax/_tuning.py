@@ -484,19 +484,24 @@ def zeroth_order_samples(tuner: Tuner, flat, unravel, frozen, cases: Case, key, 
 
 def estimate_gradient(tuner: Tuner, flat, unravel, frozen, cases: Case, key, *,
                       estimator: str = "first", sigma: float = 0.05,
-                      weights: Array | None = None, clip: float = 1e3) -> dict:  # fmt: skip
+                      weights: Array | None = None, clip: float = 1e3,
+                      case_gradients: dict | None = None) -> dict:  # fmt: skip
     r"""The gradients, in the flat tuned coordinates, of the aggregate of the per-case
     objectives (`grad`, by `estimator`, `ESTIMATORS`) and of the batch's mean chattering
     (`chattering_grad`, the surrogate's, or ZO for the pure ZO estimator), with the mean
     chattering (`chattering`) and diagnostics. `weights` are the cases' aggregate weights
     (default: those of the mean). The surrogate's per-case gradients are clipped to `clip`
-    times their median norm (`clip_rows`; `clipped` counts the clipped cases)."""
+    times their median norm (`clip_rows`; `clipped` counts the clipped cases).
+    `case_gradients`: `Tuner.case_gradients` at `flat` with these weights, if computed
+    already (the tuner computes it in a program of its own)."""
     check_choice("estimator", estimator, ESTIMATORS)
     n = _n(cases)
     w = jnp.full(n, 1.0 / n) if weights is None else weights
     out = {}
     if estimator in ("blend", "first"):
-        fo = tuner.case_gradients(flat, unravel, frozen, cases, w)
+        fo = case_gradients
+        if fo is None:
+            fo = tuner.case_gradients(flat, unravel, frozen, cases, w)
         rows, clipped = clip_rows(fo["rows"], clip)
         c_rows, _ = clip_rows(fo["chattering_rows"], clip)
         out.update(chattering=jnp.mean(fo["chattering"]), chattering_grad=jnp.mean(c_rows, 0),
@@ -600,11 +605,19 @@ def _population_program(tuner, template, frozen, rows, cases):
     return _finite(jax.vmap(tuner.batch)(j.reshape(p, n), tv.reshape(p, n)))
 
 
+def _case_gradients_program(tuner, template, frozen, v, cases, w):
+    """`Tuner.case_gradients` at `v`: the surrogate's per-case gradients, the expensive part
+    of an FO estimate, compiled on its own (the tests check this program against central
+    differences)."""
+    unravel = jax.flatten_util.ravel_pytree(template)[1]
+    return tuner.case_gradients(v, unravel, frozen, cases, w)
+
+
 def _estimate_program(tuner, template, frozen, v, key, w, cases, which, sigma, clip, margin,
-                      restore):  # fmt: skip
+                      restore, fo):  # fmt: skip
     unravel = jax.flatten_util.ravel_pytree(template)[1]
     est = estimate_gradient(tuner, v, unravel, frozen, cases, key, estimator=which,
-                            sigma=sigma, weights=w, clip=clip)  # fmt: skip
+                            sigma=sigma, weights=w, clip=clip, case_gradients=fo)  # fmt: skip
     g, projected = projected_direction(est["grad"], est["chattering_grad"], est["chattering"],
                                        tuner.weights, margin, restore)  # fmt: skip
     return g, projected, est
@@ -888,7 +901,9 @@ def tune_gradient(
     opt = _step_rule(step_size, max_backtracking, max_step_scale, optimizer)
 
     def estimate(v, key, w, cases, which):
-        return ev.run(_estimate_program, v, key, w, cases, which, sigma, clip, margin, restore)
+        fo = None if which == "zeroth" else ev.run(_case_gradients_program, v, cases, w)
+        return ev.run(_estimate_program, v, key, w, cases, which, sigma, clip, margin, restore,
+                      fo)  # fmt: skip
 
     limit = tuner.weights.chattering_limit
     target = jnp.asarray(correction * limit if limit > 0 else 0.0, ev.flat0.dtype)  # N/s

@@ -77,6 +77,10 @@ def _probe(x):
     return x + 1.0
 
 
+MASK = hj.tune_mask(filter_time_constant=True)
+"""The gains the in-process gradient tests tune (13; one mask, so that they share programs)."""
+
+
 @pytest.fixture(scope="module")
 def small_problem():
     cases = hj.stack_cases([hj.paper_case("b"), hj.paper_case("c")])
@@ -111,15 +115,18 @@ def test_relative_surrogate_reproduces_the_exact_loop(small_problem):
 
 
 def test_reverse_gradient_matches_central_differences(small_problem):
-    """The per-case reverse-mode gradient of the surrogate objective (the FO estimate)
-    against central differences of the same objective: the error falls at second order
-    until rounding, and the per-case rows sum to the gradient of the mean."""
+    """The per-case reverse-mode gradient of the surrogate objective (the FO estimate, in
+    the program `tune_gradient` runs: the test below reuses its compilation) against central
+    differences of the same objective: the error falls at second order until rounding, and
+    the per-case rows sum to the gradient of the mean."""
+    from hosmjax._tuning import _case_gradients_program, _compiled
+
     cases, cfg, weights = small_problem
     tuner = hj.Tuner(base=hj.paper_loop(), config=cfg, weights=weights, segment=50)
-    params, frozen = eqx.partition(hj.TunableGains.paper(), hj.tune_mask(filter_time_constant=True))
+    params, frozen = eqx.partition(hj.TunableGains.paper(), MASK)
     flat, unravel = jax.flatten_util.ravel_pytree(params)
-    w = jnp.full(2, 0.5)
-    fo = eqx.filter_jit(tuner.case_gradients)(flat, unravel, frozen, cases, w)
+    w = jnp.full(2, 0.5, dtype=jnp.float64)  # strongly typed, as the tuner's weights
+    fo = _compiled(_case_gradients_program)(tuner, params, frozen, flat, cases, w)
     grads = {"objective": np.asarray(jnp.mean(fo["rows"], 0)),
              "chattering": np.asarray(jnp.mean(fo["chattering_rows"], 0))}  # fmt: skip
 
@@ -131,7 +138,7 @@ def test_reverse_gradient_matches_central_differences(small_problem):
     np.testing.assert_allclose(f(flat), [jnp.mean(fo["values"]), jnp.mean(fo["chattering"])],
                                rtol=1e-12)  # fmt: skip
     for k, name in enumerate(grads):
-        for i in (0, 3, 4, 6, 7, 12):
+        for i in (0, 3, 4, 6, 7, 12):  # gamma_1, gamma_4, alpha_1, the filter, both polynomials
             errs = []
             for h in (1e-4, 1e-5, 1e-6):
                 fd = (f(flat.at[i].add(h))[k] - f(flat.at[i].add(-h))[k]) / (2 * h)
@@ -176,7 +183,8 @@ with compilations() as compiled:
                                   callback=lambda row: marks.append(len(compiled)))
 assert [r["accepted"] for r in history[1:3]] == [True, True], history
 first = [n for n in compiled[: marks[1]] if n.endswith("_program")]
-assert {"_estimate_program", "_update_program", "_case_values_program"} <= set(first), first
+assert {"_case_gradients_program", "_estimate_program", "_update_program",
+        "_case_values_program"} <= set(first), first
 again = [n for n in compiled[marks[1]:] if n.endswith("_program")]
 assert not again, again
 print("ok")
@@ -294,23 +302,28 @@ def test_chattering_correction_is_a_newton_step_onto_the_limit(small_problem):
 
     h = 1e-3
     e = jnp.eye(d)
-    tv = chattering(jnp.concatenate([v0 + h * e, v0 - h * e, v0[None]]))
+    rows = jnp.concatenate([v0 + h * e, v0 - h * e, v0[None]])
+    tv = chattering(rows)
     n = (tv[:d] - tv[d : 2 * d]) / (2 * h)
     tv0 = float(tv[-1])
+
+    def chattering_at(v):  # one design, in the rows' program (one compilation)
+        return float(chattering(rows.at[0].set(v))[0])
+
     v1 = v0 + 0.05 * n / jnp.linalg.norm(n)  # a step up the chattering
-    tv1 = float(chattering(v1[None])[0])
+    tv1 = chattering_at(v1)
     target = jnp.asarray(0.5 * (tv0 + tv1))
     value = eqx.filter_jit(_corrected_value)
     got, tv_c = value(tuner, template, frozen, v1, cases, n, target)
     moved = _corrected_design(v1, tv1, n, target)
     assert float(jnp.linalg.norm(moved - v1)) > 0
-    exact_c = float(chattering(moved[None])[0])
+    exact_c = chattering_at(moved)
     assert float(tv_c) == pytest.approx(exact_c, rel=1e-12)
     assert abs(exact_c - float(target)) < 0.1 * abs(tv1 - float(target))  # Newton: 2nd order
     exact = eqx.filter_jit(tuner.exact_loss)
     assert float(got) == pytest.approx(float(exact(_combine(template, frozen, moved), cases)),
                                        rel=1e-12)  # fmt: skip
-    for t in (jnp.asarray(tv1 + 1.0), jnp.zeros(())):  # below the target, or no target
+    for t in (jnp.asarray(tv1 + 1.0), jnp.asarray(0.0)):  # below the target, or no target
         got, tv_c = value(tuner, template, frozen, v1, cases, n, t)
         assert float(tv_c) == pytest.approx(tv1, rel=1e-12)
         assert float(got) == pytest.approx(float(exact(_combine(template, frozen, v1), cases)),
@@ -370,8 +383,9 @@ def test_gradient_tuning_never_raises_the_exact_training_objective(small_problem
     with compilations() as compiled:
         jax.jit(_probe)(jnp.zeros(3))  # a program compiled here: the log is read
         best, history = hj.tune_gradient(
-            tuner, paper, cases, cases, steps=3, callback=lambda row: marks.append(len(compiled))
-        )
+            tuner, paper, cases, cases, steps=3, mask=MASK,
+            callback=lambda row: marks.append(len(compiled)),
+        )  # fmt: skip
     exact = eqx.filter_jit(tuner.exact_loss)
     train = [r["train"] for r in history]
     assert np.all(np.diff(train) <= 0.0), train
