@@ -123,6 +123,9 @@ def _paper_case_without_offsets(name="b"):
     return hj.Case(plant=c.plant, x0=c.x0, disturbance=c.disturbance)
 
 
+_LOOP_CONFIG = hj.SimulationConfig(dt=1e-3, duration=30.0, log_every=100)
+
+
 @pytest.mark.parametrize("name", ["high_gain", "extended_state"])
 def test_linear_observers_close_the_paper_loop(name):
     """In the paper's loop (scenario b, disturbances switched on at 20 s of 30 s), each
@@ -130,8 +133,8 @@ def test_linear_observers_close_the_paper_loop(name):
     tracks the reference to within 5 mm at the end, and estimates the velocity to within
     1 cm/s."""
     loop = hj.paper_loop(derivative_source=name)
-    cfg = hj.SimulationConfig(dt=1e-3, duration=30.0, log_every=100)
-    tr = hj.simulate_batch(loop, hj.stack_cases([_paper_case_without_offsets()]), cfg).trajectory
+    cases = hj.stack_cases([_paper_case_without_offsets()])
+    tr = hj.simulate_batch(loop, cases, _LOOP_CONFIG).trajectory
     assert int(np.asarray(tr.status)[0, -1]) == hj.Status.OK
     e = np.asarray(tr.tracking_error)[0, -1, :3]
     assert np.max(np.abs(e)) < 5e-3, e
@@ -143,8 +146,8 @@ def test_linear_observers_peak_where_the_hosm_observer_does_not():
     """The paper's initial estimate offsets: every linear observer, at bandwidths 10 to 80
     rad/s, fails the loop within its first second (from 20 rad/s on: the inner loop singular
     within 10 ms, the peak of the estimated acceleration and jerk); the HOSM observer does
-    not fail over the same 1.2 s."""
-    cfg = hj.SimulationConfig(dt=1e-3, duration=1.2, log_every=10)
+    not fail over the paper's 30 s."""
+    cfg = _LOOP_CONFIG  # the test above's: its compiled programs
     cases = hj.stack_cases([hj.paper_case("b")])
     for w in (10.0, 20.0, 40.0, 80.0):
         for obs in (hj.HighGainObserver(epsilon=1 / w), hj.ExtendedStateObserver(w)):
