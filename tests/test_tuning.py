@@ -425,7 +425,7 @@ def test_a_failing_first_order_gradient_is_reused_and_backed_off(small_problem):
     tuner = hj.Tuner(base=hj.paper_loop(), config=cfg, weights=weights, segment=50)
     uphill = optax.normalize_by_update_norm(0.5)
     _, history = hj.tune_gradient(tuner, hj.TunableGains.paper(), cases, cases, steps=7,
-                                  optimizer=uphill)  # fmt: skip
+                                  optimizer=uphill, mask=MASK)  # fmt: skip
     rows = history[1:]
     assert [r["estimator"] for r in rows] == ["first", "first", "zeroth", "first", "zeroth",
                                               "zeroth", "first"]  # fmt: skip
@@ -595,7 +595,7 @@ def test_interrupted_tuning_resumes_to_the_same_result(small_problem, tmp_path):
     cases, cfg, weights = small_problem
     tuner = hj.Tuner(base=hj.paper_loop(), config=cfg, weights=weights, segment=50)
     paper = hj.TunableGains.paper()
-    runs = ((hj.tune_gradient, dict(steps=3)),
+    runs = ((hj.tune_gradient, dict(steps=3, mask=MASK)),
             (hj.tune_cma, dict(generations=3, popsize=4)),
             (hj.tune_random, dict(batches=3, batch_size=2)))  # fmt: skip
     for tune, kw in runs:
