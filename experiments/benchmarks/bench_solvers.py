@@ -17,12 +17,12 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
-import time
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from timing import median_time  # experiments/benchmarks/timing.py, beside this script
 
 import hosmjax as hj
 
@@ -72,13 +72,7 @@ def measure(n: int = 4096, repeats: int = 20, rounds: int = 3) -> list[dict]:
     samples = {key: [] for key in compiled}
     for _ in range(rounds):
         for key, fn in compiled.items():
-            jax.block_until_ready(fn(*args))
-            times = []
-            for _ in range(repeats):
-                t0 = time.perf_counter()
-                jax.block_until_ready(fn(*args))
-                times.append(time.perf_counter() - t0)
-            samples[key].append(statistics.median(times))
+            samples[key].append(median_time(fn, *args, repeats=repeats))
     rows = []
     for name in SOLVERS:
         ns = {k: 1e9 * statistics.median(samples[name, k]) / n for k in ("step", "jvp", "vjp")}

@@ -8,17 +8,22 @@ import time
 import jax
 
 
-def compile_and_time(fn, *args, repeats: int, compiler_options=None):
-    """Compiles `jax.jit(fn)` for `args`, runs it once to warm up, then `repeats` times.
-    Returns the compiled program, the median run time [s] and the compile time [s]
-    (tracing, lowering and compiling)."""
-    t0 = time.perf_counter()
-    compiled = jax.jit(fn, compiler_options=compiler_options).lower(*args).compile()
-    compile_s = time.perf_counter() - t0
+def median_time(compiled, *args, repeats: int) -> float:
+    """Runs `compiled(*args)` once to warm up, then `repeats` times; the median run time [s]."""
     jax.block_until_ready(compiled(*args))
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
         jax.block_until_ready(compiled(*args))
         times.append(time.perf_counter() - t0)
-    return compiled, statistics.median(times), compile_s
+    return statistics.median(times)
+
+
+def compile_and_time(fn, *args, repeats: int, compiler_options=None):
+    """Compiles `jax.jit(fn)` for `args` and times it (`median_time`). Returns the compiled
+    program, the median run time [s] and the compile time [s] (tracing, lowering and
+    compiling)."""
+    t0 = time.perf_counter()
+    compiled = jax.jit(fn, compiler_options=compiler_options).lower(*args).compile()
+    compile_s = time.perf_counter() - t0
+    return compiled, median_time(compiled, *args, repeats=repeats), compile_s
