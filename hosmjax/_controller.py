@@ -20,12 +20,14 @@ from __future__ import annotations
 import abc
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.custom_derivatives import SymbolicZero
 from jaxtyping import Array, ArrayLike, Bool, Float
 
 from ._fastmath import cos
-from ._lie import lie_terms
+from ._lie import lie_input_derivative, lie_terms
 from ._model import QuadrotorParams
 from ._reconstruction import AbstractInnerState, ReconstructedState
 from ._validation import check_range, is_concrete
@@ -175,6 +177,62 @@ def inner_loop(
     return solve_decoupling(delta_safe, rhs)
 
 
+@jax.custom_jvp
+def linearizing_input(
+    x: Float[Array, "14"],
+    v: Float[Array, "4"],
+    params: QuadrotorParams,
+    ok: Bool[Array, ""],
+    b: Float[Array, "4"],
+    delta: Float[Array, "4 4"],
+) -> Float[Array, "4"]:
+    r"""The inner loop's input $\bar u = \Delta(x)^{-1} (v - b(x))$ (eq. (12), `inner_loop`)
+    from the Lie terms `b, delta` $= b(x), \Delta(x)$ of `lie_terms(x, params)`, with the
+    derivative of the solution of $b(x) + \Delta(x)\,\bar u = v$:
+
+    $$\delta\bar u = \Delta^{-1}\big(\delta v - \partial_x [b + \Delta \bar u]\,\delta x
+      - \partial_p [b + \Delta \bar u]\,\delta p\big),$$
+
+    the bracket at fixed $\bar u$ (`lie_input_derivative`). That is the derivative of
+    `inner_loop(*lie_terms(x, params), v, ok)` (the value is the same operations), taken along
+    one field $f + \sum_j g_j \bar u_j$ instead of differentiating $b$ and the four columns
+    of $\Delta$ separately. `b` and `delta` are values only: their tangents are not read, so
+    the caller passes them through `jax.lax.stop_gradient`. Where `ok` is false the input and
+    its derivative are zero."""
+    return inner_loop(b, delta, v, ok)
+
+
+def _is_zero(t) -> bool:
+    return isinstance(t, SymbolicZero)
+
+
+def _linearizing_input_jvp(primals, tangents):
+    x, v, params, ok, b, delta = primals
+    dx, dv, dparams = tangents[:3]
+    u = inner_loop(b, delta, v, ok)
+    p_leaves, p_tree = jax.tree_util.tree_flatten(params)
+    dp_leaves = jax.tree_util.tree_leaves(dparams, is_leaf=_is_zero)
+    moving = [not _is_zero(t) for t in dp_leaves]
+    if _is_zero(dx) and not any(moving):
+        dpsi = jnp.zeros_like(v)
+    else:
+
+        def psi(x_, *moved):
+            it = iter(moved)
+            leaves = [next(it) if m else p for p, m in zip(p_leaves, moving, strict=True)]
+            return lie_input_derivative(x_, u, jax.tree_util.tree_unflatten(p_tree, leaves))
+
+        dx_ = jnp.zeros_like(x) if _is_zero(dx) else dx
+        moved = [p for p, m in zip(p_leaves, moving, strict=True) if m]
+        dmoved = [t for t, m in zip(dp_leaves, moving, strict=True) if m]
+        dpsi = jax.jvp(psi, (x, *moved), (dx_, *dmoved))[1]
+    dv_ = jnp.zeros_like(v) if _is_zero(dv) else dv
+    return u, inner_loop(dpsi, delta, dv_, ok)
+
+
+linearizing_input.defjvp(_linearizing_input_jvp, symbolic_zeros=True)
+
+
 def hurwitz_coefficients(c: Float[ArrayLike, "*rows n"]) -> Float[Array, "*rows n"]:
     r"""Coefficients $(a_0, \dots, a_{n-1})$, lowest order first, of the monic polynomial
     $s^n + a_{n-1} s^{n-1} + \dots + a_0$ whose Routh continued fraction has the parameters
@@ -322,8 +380,10 @@ class FeedbackLinearization(AbstractController):
             & jnp.all(jnp.isfinite(delta))
             & jnp.all(jnp.isfinite(b))
         )
-        return ControlAction(virtual_input=v, inputs=inner_loop(b, delta, v, ok), ok=ok,
-                             inner_state=x_in)  # fmt: skip
+        # the input's derivative by `linearizing_input`'s rule, not through `b` and `delta`
+        inputs = linearizing_input(x_in, v, nominal, ok, jax.lax.stop_gradient(b),
+                                   jax.lax.stop_gradient(delta))  # fmt: skip
+        return ControlAction(virtual_input=v, inputs=inputs, ok=ok, inner_state=x_in)
 
     def inner_state(self, estimates, x, nominal):
         return self.state(x, estimates, nominal)[0]

@@ -295,3 +295,25 @@ def lie_terms(
         b.extend(tans[0])
         rows.extend(jnp.stack([t[i] for t in tans[1:]]) for i in range(stop - start))
     return jnp.stack(b), jnp.stack(rows)
+
+
+def lie_input_derivative(
+    x: Float[Array, "14"], u: Float[Array, "4"], params: QuadrotorParams
+) -> Float[Array, "4"]:
+    r"""$b(x) + \Delta(x)\,u = L_{F_u} L_f^{r_i - 1} h_i(x)$: the outputs' derivatives of
+    order $r = (4, 4, 4, 2)$ along the nominal field with the input held,
+    $F_u(x) = f(x) + \sum_j g_j(x) u_j$ (the model is affine in $u$), by one `jax.jvp` per
+    block of outputs instead of one per direction $f, g_1, \dots, g_4$ (`lie_terms`).
+
+    Its derivative in $x$ at fixed $u$ is $\partial b\,\delta x + (\partial \Delta\,
+    \delta x)\,u$: what the inner loop's input $\bar u = \Delta^{-1}(v - b)$ needs of the
+    Lie terms' derivative (`linearizing_input`), at a fifth of the tangents."""
+    xs = _as_tuple(x)
+    f, _ = _tuple_fields(params, x.dtype)
+    field = _quadrotor_rhs_parts(xs, u, jnp.zeros(6, x.dtype), params)
+    out = []
+    for start, stop in _OUTPUT_BLOCKS:
+        phi = _tuple_top(f, _tuple_output(start, stop), RELATIVE_DEGREE[start] - 1)
+        out.extend(jax.jvp(phi, (xs,), (field,))[1])
+    return jnp.stack(out)
+

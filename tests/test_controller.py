@@ -59,6 +59,67 @@ def test_inner_loop_inverts_and_is_nan_free_when_flagged():
     assert np.all(np.isfinite(u_bad))
 
 
+def _input_through_lie_terms(x, v, params, ok):
+    """The inner loop's input differentiated through $b$ and the four columns of $\\Delta$."""
+    return hj.inner_loop(*hj.lie_terms(x, params), v, ok)
+
+
+def _input_by_its_rule(x, v, params, ok):
+    """The same input as the controller computes it (`linearizing_input`'s derivative)."""
+    b, delta = hj.lie_terms(x, params)
+    return hj.linearizing_input(x, v, params, ok, jax.lax.stop_gradient(b),
+                                jax.lax.stop_gradient(delta))  # fmt: skip
+
+
+def test_linearizing_input_derivative_equals_ad_through_the_lie_terms():
+    """`linearizing_input`'s derivative rule (the solution's derivative, one field along
+    $f + g\\bar u$) in reverse mode against forward-mode AD through `lie_terms` and
+    `inner_loop`, in the state and the virtual input; along a tangent of the model's
+    parameters; and against central differences. Where `ok` is false the input and its
+    derivative are zero."""
+    rng = np.random.default_rng(11)
+    params = hj.QuadrotorParams(Ix=1.1, Iy=1.3, Iz=1.9)
+    hover = np.asarray(hj.hover_state(params))
+    xs = jnp.asarray(hover + np.c_[0.3 * rng.standard_normal((5, 12)), 0.4 * np.ones(5),
+                                   0.2 * np.ones(5)])  # fmt: skip
+    vs = jnp.asarray(rng.standard_normal((5, 4)))
+    dxs = jnp.asarray(rng.standard_normal((5, 14))).at[:, 12].set(0.0)
+    h = 1e-6
+
+    @jax.jit
+    @jax.vmap
+    def compare(x, v, dx):
+        ok = jnp.asarray(True)
+        out = {"value": (_input_by_its_rule(x, v, params, ok),
+                         _input_through_lie_terms(x, v, params, ok))}  # fmt: skip
+        # the rule in reverse mode against AD through the Lie terms in forward mode
+        out["reverse"] = (jax.jacrev(_input_by_its_rule, argnums=(0, 1))(x, v, params, ok),
+                          jax.jacfwd(_input_through_lie_terms, argnums=(0, 1))(x, v, params, ok))
+        # and along one tangent of the model's parameters (forward mode, both)
+        dp = jax.tree_util.tree_map(lambda a: 0.1 * a, params)
+        out["parameters"] = tuple(
+            jax.jvp(lambda p, fn=fn: fn(x, v, p, ok), (params,), (dp,))[1]
+            for fn in (_input_by_its_rule, _input_through_lie_terms))  # fmt: skip
+        tangent = jax.jvp(lambda z: _input_by_its_rule(z, v, params, ok), (x,), (dx,))[1]
+        fd = (_input_by_its_rule(x + h * dx, v, params, ok)
+              - _input_by_its_rule(x - h * dx, v, params, ok)) / (2 * h)  # fmt: skip
+        off = jnp.asarray(False)
+        zero = (_input_by_its_rule(x, v, params, off),
+                jax.jacrev(_input_by_its_rule, argnums=(0, 1))(x, v, params, off))
+        return out, tangent, fd, zero
+
+    out, tangent, fd, zero = compare(xs, vs, dxs)
+    np.testing.assert_array_equal(*out["value"])  # the same operations
+    for mode in ("reverse", "parameters"):
+        for g, w in zip(*(jax.tree_util.tree_leaves(t) for t in out[mode]), strict=True):
+            assert np.max(np.abs(w)) > 0, mode
+            np.testing.assert_allclose(g, w, rtol=0, atol=1e-11 * np.max(np.abs(w)),
+                                       err_msg=mode)  # fmt: skip
+    np.testing.assert_allclose(tangent, fd, rtol=1e-6,
+                               atol=1e-7 * float(jnp.max(jnp.abs(fd))))  # fmt: skip
+    assert all(np.all(np.asarray(t) == 0.0) for t in jax.tree_util.tree_leaves(zero))
+
+
 def test_block_solve_matches_lapack():
     """`solve_decoupling` (block elimination, adjugate) against `np.linalg.solve`: on random
     well-conditioned 4x4 systems and on the quadrotor's Delta at random states."""

@@ -82,3 +82,34 @@ def test_relative_degree_rejects_missing_degree():
         hj.relative_degree(
             lambda z: jnp.zeros(2), lambda z: jnp.zeros((2, 1)), lambda z: z[:1], jnp.ones(2), 3
         )
+
+
+def test_lie_input_derivative_is_b_plus_delta_u():
+    """`lie_input_derivative(x, u)` (one `jvp` along $f + g u$ per block) equals $b + \\Delta u$
+    of the symbolic derivation, and its derivative in $x$ (along random directions) equals
+    that of $b + \\Delta u$ at fixed $u$ from `lie_terms` (another AD path: five directions)."""
+    sym = _symbolic_terms()
+    prm = (1.7, 0.93, 1.31, 2.05, 0.13, 9.81)
+    xs = _random_states(12, seed=4)
+    us = np.random.default_rng(5).normal(size=(12, 4)) * np.array([10.0, 0.5, 0.5, 0.5])
+    got = jax.jit(jax.vmap(lambda x, u: hj.lie_input_derivative(x, u, PARAMS)))(
+        jnp.asarray(xs), jnp.asarray(us))  # fmt: skip
+    for x, u, g in zip(xs, us, got, strict=True):
+        b, d = sym(x, prm)
+        want = b + d @ u
+        np.testing.assert_allclose(g, want, rtol=0, atol=1e-10 * np.max(np.abs(want)))
+
+    def via_terms(x, u):
+        b, d = hj.lie_terms(x, PARAMS)
+        return b + d @ u
+
+    dxs = jnp.asarray(np.random.default_rng(6).normal(size=(12, 14)))
+
+    @jax.jit
+    @jax.vmap
+    def tangents(x, u, dx):
+        return tuple(jax.jvp(lambda z, fn=fn: fn(z, u), (x,), (dx,))[1]
+                     for fn in (lambda z, u: hj.lie_input_derivative(z, u, PARAMS), via_terms))
+
+    a, r = tangents(jnp.asarray(xs), jnp.asarray(us), dxs)
+    np.testing.assert_allclose(a, r, rtol=0, atol=1e-12 * float(jnp.max(jnp.abs(r))))
