@@ -177,7 +177,6 @@ def inner_loop(
     return solve_decoupling(delta_safe, rhs)
 
 
-@jax.custom_jvp
 def linearizing_input(
     x: Float[Array, "14"],
     v: Float[Array, "4"],
@@ -196,9 +195,14 @@ def linearizing_input(
     the bracket at fixed $\bar u$ (`lie_input_derivative`). That is the derivative of
     `inner_loop(*lie_terms(x, params), v, ok)` (the value is the same operations), taken along
     one field $f + \sum_j g_j \bar u_j$ instead of differentiating $b$ and the four columns
-    of $\Delta$ separately. `b` and `delta` are values only: their tangents are not read, so
-    the caller passes them through `jax.lax.stop_gradient`. Where `ok` is false the input and
-    its derivative are zero."""
+    of $\Delta$ separately. `b` and `delta` are values only: no derivative flows through
+    them. Where `ok` is false the input and its derivative are zero."""
+    return _linearizing_input(x, v, params, ok, jax.lax.stop_gradient(b),
+                              jax.lax.stop_gradient(delta))  # fmt: skip
+
+
+@jax.custom_jvp
+def _linearizing_input(x, v, params, ok, b, delta):
     return inner_loop(b, delta, v, ok)
 
 
@@ -208,29 +212,22 @@ def _is_zero(t) -> bool:
 
 def _linearizing_input_jvp(primals, tangents):
     x, v, params, ok, b, delta = primals
-    dx, dv, dparams = tangents[:3]
+    dx, dv, dparams = tangents[:3]  # those of `b` and `delta` are not read
     u = inner_loop(b, delta, v, ok)
-    p_leaves, p_tree = jax.tree_util.tree_flatten(params)
-    dp_leaves = jax.tree_util.tree_leaves(dparams, is_leaf=_is_zero)
-    moving = [not _is_zero(t) for t in dp_leaves]
-    if _is_zero(dx) and not any(moving):
+    # only the parameters with a tangent are differentiated (the loop's nominal model has none)
+    moving = jax.tree_util.tree_map(lambda t: not _is_zero(t), dparams, is_leaf=_is_zero)
+    dyn, static = eqx.partition(params, moving)
+    if _is_zero(dx) and not jax.tree_util.tree_leaves(dyn):
         dpsi = jnp.zeros_like(v)
     else:
-
-        def psi(x_, *moved):
-            it = iter(moved)
-            leaves = [next(it) if m else p for p, m in zip(p_leaves, moving, strict=True)]
-            return lie_input_derivative(x_, u, jax.tree_util.tree_unflatten(p_tree, leaves))
-
-        dx_ = jnp.zeros_like(x) if _is_zero(dx) else dx
-        moved = [p for p, m in zip(p_leaves, moving, strict=True) if m]
-        dmoved = [t for t, m in zip(dp_leaves, moving, strict=True) if m]
-        dpsi = jax.jvp(psi, (x, *moved), (dx_, *dmoved))[1]
-    dv_ = jnp.zeros_like(v) if _is_zero(dv) else dv
-    return u, inner_loop(dpsi, delta, dv_, ok)
+        dpsi = jax.jvp(lambda x_, p_: lie_input_derivative(x_, u, eqx.combine(p_, static)),
+                       (x, dyn),
+                       (jnp.zeros_like(x) if _is_zero(dx) else dx,
+                        eqx.filter(dparams, moving, is_leaf=_is_zero)))[1]  # fmt: skip
+    return u, inner_loop(dpsi, delta, jnp.zeros_like(v) if _is_zero(dv) else dv, ok)
 
 
-linearizing_input.defjvp(_linearizing_input_jvp, symbolic_zeros=True)
+_linearizing_input.defjvp(_linearizing_input_jvp, symbolic_zeros=True)
 
 
 def hurwitz_coefficients(c: Float[ArrayLike, "*rows n"]) -> Float[Array, "*rows n"]:
@@ -381,8 +378,7 @@ class FeedbackLinearization(AbstractController):
             & jnp.all(jnp.isfinite(b))
         )
         # the input's derivative by `linearizing_input`'s rule, not through `b` and `delta`
-        inputs = linearizing_input(x_in, v, nominal, ok, jax.lax.stop_gradient(b),
-                                   jax.lax.stop_gradient(delta))  # fmt: skip
+        inputs = linearizing_input(x_in, v, nominal, ok, b, delta)
         return ControlAction(virtual_input=v, inputs=inputs, ok=ok, inner_state=x_in)
 
     def inner_state(self, estimates, x, nominal):

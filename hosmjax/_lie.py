@@ -265,6 +265,18 @@ def quadrotor_lie_derivatives(
     )
 
 
+
+def _block_tops(f):
+    r"""For each block of outputs of one relative degree $r$ (`_OUTPUT_BLOCKS`): its index range
+    and $x \mapsto L_f^{r-1} h(x)$ on tuples, whose derivative along a field gives the block's
+    Lie terms."""
+    for start, stop in _OUTPUT_BLOCKS:
+        degree = RELATIVE_DEGREE[start]
+        if any(r != degree for r in RELATIVE_DEGREE[start:stop]):  # pragma: no cover
+            raise AssertionError("an output block must have one relative degree")
+        yield start, stop, _tuple_top(f, _tuple_output(start, stop), degree - 1)
+
+
 @jax.jit
 def lie_terms(
     x: Float[Array, "14"], params: QuadrotorParams
@@ -286,11 +298,7 @@ def lie_terms(
     f, g = _tuple_fields(params, x.dtype)
     directions = (f(xs), *(g(xs, j) for j in range(N_INPUT)))
     b, rows = [], []
-    for start, stop in _OUTPUT_BLOCKS:
-        degree = RELATIVE_DEGREE[start]
-        if any(r != degree for r in RELATIVE_DEGREE[start:stop]):  # pragma: no cover
-            raise AssertionError("an output block must have one relative degree")
-        phi = _tuple_top(f, _tuple_output(start, stop), degree - 1)
+    for start, stop, phi in _block_tops(f):
         tans = [jax.jvp(phi, (xs,), (d,))[1] for d in directions]
         b.extend(tans[0])
         rows.extend(jnp.stack([t[i] for t in tans[1:]]) for i in range(stop - start))
@@ -312,8 +320,6 @@ def lie_input_derivative(
     f, _ = _tuple_fields(params, x.dtype)
     field = _quadrotor_rhs_parts(xs, u, jnp.zeros(6, x.dtype), params)
     out = []
-    for start, stop in _OUTPUT_BLOCKS:
-        phi = _tuple_top(f, _tuple_output(start, stop), RELATIVE_DEGREE[start] - 1)
+    for _, _, phi in _block_tops(f):
         out.extend(jax.jvp(phi, (xs,), (field,))[1])
     return jnp.stack(out)
-

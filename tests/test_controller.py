@@ -66,9 +66,7 @@ def _input_through_lie_terms(x, v, params, ok):
 
 def _input_by_its_rule(x, v, params, ok):
     """The same input as the controller computes it (`linearizing_input`'s derivative)."""
-    b, delta = hj.lie_terms(x, params)
-    return hj.linearizing_input(x, v, params, ok, jax.lax.stop_gradient(b),
-                                jax.lax.stop_gradient(delta))  # fmt: skip
+    return hj.linearizing_input(x, v, params, ok, *hj.lie_terms(x, params))
 
 
 def test_linearizing_input_derivative_equals_ad_through_the_lie_terms():
