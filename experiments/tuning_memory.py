@@ -2,16 +2,18 @@
 study (`sweeps/tuning.toml`, both readings) over 20 s at dt = 1e-3, against one exact forward
 pass of the same batch.
 
-Runs in this process: the exact objective, then the surrogate's per-case first-order
+Runs in this process, on `--devices` XLA host devices (default one; `hosmjax tune` lays its
+batches over one per core): the exact objective, then the surrogate's per-case first-order
 gradient (reverse mode, each step rematerialised; `--segment S` also rematerialises segments
 of S steps, which bounds the memory of the stored carries at the price of a second forward
 replay). Reports compile times, XLA's memory estimate of each compiled program, the run
-times and their ratio, and the process's peak resident memory (compilation included; run one
-configuration per process to read it for that configuration alone). Prints a table and
-writes JSON.
+times (median of `--repeats`) and their ratio, and the process's peak resident memory
+(compilation included; run one configuration per process to read it for that
+configuration alone). Prints a table and writes JSON.
 
     python experiments/tuning_memory.py --out results/tuning_memory.json
     python experiments/tuning_memory.py --out results/tuning_memory_seg.json --segment 1000
+    python experiments/tuning_memory.py --out results/tuning_memory_2dev.json --devices 2
 """
 
 from __future__ import annotations
@@ -20,17 +22,11 @@ import argparse
 import dataclasses
 import json
 import resource
+import statistics
 import time
 from pathlib import Path
 
-import equinox as eqx
-import jax
-import jax.flatten_util
-import jax.numpy as jnp
-
 import hosmjax as hj
-
-jax.config.update("jax_enable_x64", True)  # hosmjax computes in float64
 
 STUDY = Path(__file__).resolve().parents[1] / "sweeps" / "tuning.toml"
 
@@ -44,10 +40,30 @@ def main(argv=None) -> int:
                    help="rematerialised segment length (default: none, every step's carry "
                         "kept)")  # fmt: skip
     p.add_argument("--mode", choices=("reverse", "forward"), default="reverse")
+    p.add_argument("--repeats", type=int, default=3,
+                   help="runs of each compiled program; the median is reported")  # fmt: skip
+    p.add_argument("--devices", type=int, default=1,
+                   help="XLA host devices, the batch sharded over them (`shard_cases`) as "
+                        "`hosmjax tune` lays it (one per core there); default 1")  # fmt: skip
     a = p.parse_args(argv)
+    if a.devices < 1:
+        p.error(f"--devices must be at least 1, got {a.devices}")
+    if a.repeats < 1:
+        p.error(f"--repeats must be at least 1, got {a.repeats}")
+    if not hj.split_host_devices(n=a.devices) and a.devices > 1:
+        p.error("--devices: XLA_FLAGS already sets the host device count, or JAX has started")
+    # JAX starts here, after the device count is set
+    import equinox as eqx
+    import jax
+    import jax.flatten_util
+    import jax.numpy as jnp
+
+    jax.config.update("jax_enable_x64", True)  # hosmjax computes in float64
     opts, study = hj.parse_tuning(STUDY.read_text())
     study = dataclasses.replace(study, cases=max(study.cases, a.cases // study.n_points))
     base, cases, config = hj.study_batch(study, hj.split_indices(study, a.cases))
+    if a.devices > 1:
+        cases = hj.shard_cases(cases)
     config = hj.SimulationConfig(dt=config.dt, duration=a.duration, log_every=1)
     weights = hj.ObjectiveWeights(settle=opts["settle"], chattering_limit=1000.0,
                                   chattering_penalty=1.0)  # fmt: skip
@@ -72,22 +88,28 @@ def main(argv=None) -> int:
         compile_s = time.perf_counter() - t0
         mem = compiled.memory_analysis()
         est = (mem.temp_size_in_bytes + mem.argument_size_in_bytes + mem.output_size_in_bytes)
-        t0 = time.perf_counter()
-        jax.block_until_ready(compiled(flat, cases))
-        run_s = time.perf_counter() - t0
+        runs = []
+        for _ in range(a.repeats):
+            t0 = time.perf_counter()
+            jax.block_until_ready(compiled(flat, cases))
+            runs.append(time.perf_counter() - t0)
+        run_s = statistics.median(runs)
         rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-        rows.append(dict(program=name, compile_s=compile_s, run_s=run_s, xla_memory_mib=est / 2**20,
-                         peak_rss_mib_so_far=rss))  # fmt: skip
-        print(f"{name:30s} compile {compile_s:6.1f} s, run {run_s:7.1f} s, XLA memory "
+        rows.append(dict(program=name, compile_s=compile_s, run_s=run_s, runs_s=runs,
+                         xla_memory_mib=est / 2**20, peak_rss_mib_so_far=rss))  # fmt: skip
+        print(f"{name:30s} compile {compile_s:6.1f} s, run {run_s:7.1f} s (median of "
+              f"{len(runs)}, min {min(runs):.1f}), XLA memory "
               f"{est / 2**20:8.1f} MiB, process peak RSS so far {rss:8.1f} MiB",
               flush=True)  # fmt: skip
     ratio = rows[1]["run_s"] / rows[0]["run_s"]
     print(f"gradient / exact forward pass = {ratio:.2f} ({a.cases} cases x {a.duration:g} s, "
-          f"segment {'none' if a.segment is None else a.segment})", flush=True)  # fmt: skip
+          f"segment {'none' if a.segment is None else a.segment}, "
+          f"{jax.local_device_count()} device(s))", flush=True)  # fmt: skip
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(dict(cases=a.cases, duration=a.duration, segment=a.segment,
-                                   mode=a.mode, rows=rows, ratio=ratio), indent=2))  # fmt: skip
+                                   mode=a.mode, devices=jax.local_device_count(), rows=rows,
+                                   ratio=ratio), indent=2))  # fmt: skip
     return 0
 
 
