@@ -50,8 +50,9 @@ def main(argv=None) -> int:
         p.error(f"--devices must be at least 1, got {a.devices}")
     if a.repeats < 1:
         p.error(f"--repeats must be at least 1, got {a.repeats}")
-    if not hj.split_host_devices(n=a.devices) and a.devices > 1:
-        p.error("--devices: XLA_FLAGS already sets the host device count, or JAX has started")
+    if a.cases % a.devices:  # `shard_cases` leaves a batch it cannot split evenly unsharded
+        p.error(f"--cases ({a.cases}) must be a multiple of --devices ({a.devices})")
+    hj.split_host_devices(n=a.devices)  # unless XLA_FLAGS sets the count already
     # JAX starts here, after the device count is set
     import equinox as eqx
     import jax
@@ -59,6 +60,9 @@ def main(argv=None) -> int:
     import jax.numpy as jnp
 
     jax.config.update("jax_enable_x64", True)  # hosmjax computes in float64
+    if a.devices > 1 and jax.local_device_count() != a.devices:
+        p.error(f"--devices {a.devices}: JAX sees {jax.local_device_count()} device(s); "
+                f"XLA_FLAGS sets the host device count")  # fmt: skip
     opts, study = hj.parse_tuning(STUDY.read_text())
     study = dataclasses.replace(study, cases=max(study.cases, a.cases // study.n_points))
     base, cases, config = hj.study_batch(study, hj.split_indices(study, a.cases))
@@ -104,11 +108,11 @@ def main(argv=None) -> int:
     ratio = rows[1]["run_s"] / rows[0]["run_s"]
     print(f"gradient / exact forward pass = {ratio:.2f} ({a.cases} cases x {a.duration:g} s, "
           f"segment {'none' if a.segment is None else a.segment}, "
-          f"{jax.local_device_count()} device(s))", flush=True)  # fmt: skip
+          f"{a.devices} device(s))", flush=True)  # fmt: skip
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(dict(cases=a.cases, duration=a.duration, segment=a.segment,
-                                   mode=a.mode, devices=jax.local_device_count(), rows=rows,
+                                   mode=a.mode, devices=a.devices, rows=rows,
                                    ratio=ratio), indent=2))  # fmt: skip
     return 0
 

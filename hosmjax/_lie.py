@@ -265,7 +265,6 @@ def quadrotor_lie_derivatives(
     )
 
 
-
 def _block_tops(f):
     r"""For each block of outputs of one relative degree $r$ (`_OUTPUT_BLOCKS`): its index range
     and $x \mapsto L_f^{r-1} h(x)$ on tuples, whose derivative along a field gives the block's
