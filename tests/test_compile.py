@@ -6,10 +6,13 @@ import re
 import equinox as eqx
 import jax
 import numpy as np
+import pytest
 
 import hosmjax as hj
 
 
+@pytest.mark.slow  # the loop compiled twice, with and without the options (every default
+# test runs the library's loops with them)
 def test_compiler_options_remove_copies_and_keep_results_bitwise():
     loop = hj.paper_loop()
     cases = hj.stack_cases([hj.paper_case("b"), hj.paper_case("c")])

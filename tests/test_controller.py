@@ -72,9 +72,11 @@ def _input_by_its_rule(x, v, params, ok):
 def test_linearizing_input_derivative_equals_ad_through_the_lie_terms():
     """`linearizing_input`'s derivative rule (the solution's derivative, one field along
     $f + g\\bar u$) in reverse mode against forward-mode AD through `lie_terms` and
-    `inner_loop`, in the state and the virtual input; along a tangent of the model's
-    parameters; and against central differences. Where `ok` is false the input and its
-    derivative are zero."""
+    `inner_loop`, in the state and the virtual input (the bilinear form $w^T J t$ for a
+    random tangent $t$ and cotangent $w$ at each point: two Jacobians that differ give
+    different forms for almost every pair); along a tangent of the model's parameters; and
+    against central differences. Where `ok` is false the input and its derivative are
+    zero."""
     rng = np.random.default_rng(11)
     params = hj.QuadrotorParams(Ix=1.1, Iy=1.3, Iz=1.9)
     hover = np.asarray(hj.hover_state(params))
@@ -82,17 +84,22 @@ def test_linearizing_input_derivative_equals_ad_through_the_lie_terms():
                                    0.2 * np.ones(5)])  # fmt: skip
     vs = jnp.asarray(rng.standard_normal((5, 4)))
     dxs = jnp.asarray(rng.standard_normal((5, 14))).at[:, 12].set(0.0)
+    dvs = jnp.asarray(rng.standard_normal((5, 4)))
+    ws = jnp.asarray(rng.standard_normal((5, 4)))
     h = 1e-6
 
     @jax.jit
     @jax.vmap
-    def compare(x, v, dx):
+    def compare(x, v, dx, dv, w):
         ok = jnp.asarray(True)
         out = {"value": (_input_by_its_rule(x, v, params, ok),
                          _input_through_lie_terms(x, v, params, ok))}  # fmt: skip
         # the rule in reverse mode against AD through the Lie terms in forward mode
-        out["reverse"] = (jax.jacrev(_input_by_its_rule, argnums=(0, 1))(x, v, params, ok),
-                          jax.jacfwd(_input_through_lie_terms, argnums=(0, 1))(x, v, params, ok))
+        _, pull = jax.vjp(lambda z, y: _input_by_its_rule(z, y, params, ok), x, v)
+        gx, gv = pull(w)
+        push = jax.jvp(lambda z, y: _input_through_lie_terms(z, y, params, ok), (x, v),
+                       (dx, dv))[1]  # fmt: skip
+        out["reverse"] = (gx @ dx + gv @ dv, w @ push)
         # and along one tangent of the model's parameters (forward mode, both)
         dp = jax.tree_util.tree_map(lambda a: 0.1 * a, params)
         out["parameters"] = tuple(
@@ -103,10 +110,10 @@ def test_linearizing_input_derivative_equals_ad_through_the_lie_terms():
               - _input_by_its_rule(x - h * dx, v, params, ok)) / (2 * h)  # fmt: skip
         off = jnp.asarray(False)
         zero = (_input_by_its_rule(x, v, params, off),
-                jax.jacrev(_input_by_its_rule, argnums=(0, 1))(x, v, params, off))
+                jax.vjp(lambda z, y: _input_by_its_rule(z, y, params, off), x, v)[1](w))
         return out, tangent, fd, zero
 
-    out, tangent, fd, zero = compare(xs, vs, dxs)
+    out, tangent, fd, zero = compare(xs, vs, dxs, dvs, ws)
     np.testing.assert_array_equal(*out["value"])  # the same operations
     for mode in ("reverse", "parameters"):
         for g, w in zip(*(jax.tree_util.tree_leaves(t) for t in out[mode]), strict=True):

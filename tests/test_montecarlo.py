@@ -432,15 +432,28 @@ def test_montecarlo_interrupted_by_sigint_resumes_to_the_same_study(reference, t
     _assert_same_study(read_results(out), ref)
 
 
-def test_merged_static_strings_keep_their_full_width(tmp_path):
+def test_merged_static_strings_keep_their_full_width(tmp_path, monkeypatch):
     """A static string input gridded over compiled groups ("observer", then the longer
     "finite_difference"): the merged results hold each value whole (the first chunk file's
-    encoding must not fix the width of the others)."""
-    text = STUDY.replace("duration = 2.0", "duration = 0.6") + (
+    encoding must not fix the width of the others). What is under test is the chunk files and
+    their merge, so each group's simulation is replaced by metrics of the right shapes (the
+    two groups' loops would be two programs to compile)."""
+    import hosmjax._montecarlo as mc
+
+    def no_simulation(study, indices, chunk_size=None, n_devices=1, **kwargs):
+        idx = np.asarray(indices)
+        metrics = {name: np.full((idx.size, *(len(mc.COORDS[d]) for d in dims)), 0.5)
+                   for name, dims in mc.METRIC_DIMS.items()}  # fmt: skip
+        return hj.sample_inputs(study, idx), metrics, np.zeros((idx.size, 0))
+
+    monkeypatch.setattr(mc, "run_cases", no_simulation)
+    text = STUDY.replace("log_cases = 2", "log_cases = 0") + (
         '\n[loop]\nderivative_source = {grid = ["observer", "finite_difference"]}\n'
         "compensate_disturbance = false\n"
     )
-    ds = run_study(parse_study(text), tmp_path / "s", chunk_size=CHUNK)
+    study = parse_study(text)
+    ds = run_study(study, tmp_path / "s", chunk_size=CHUNK)
+    assert len(study.groups()) == 2 and len(list((tmp_path / "s" / "chunks").iterdir())) == 6
     values = ds["loop.derivative_source"].values
     assert sorted(set(values.tolist())) == ["finite_difference", "observer"]
     assert read_results(tmp_path / "s")["loop.derivative_source"].values.tolist() == list(values)

@@ -99,6 +99,8 @@ def test_redraw_from_saved_datasets(quick_out):
     assert (quick_out / "claims.md").read_text() == before
 
 
+@pytest.mark.slow  # a second reproduction (quick), with tuned gains; the Monte Carlo study
+# with a gains file is a default test
 def test_quick_figures_with_tuned_gains(tmp_path):
     """`hosmjax figures --quick --gains FILE`: every loop runs with the file's gains, the
     datasets, the figures and the claims report say so (after the default run above the

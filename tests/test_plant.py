@@ -114,11 +114,12 @@ STUDY = small_study("own_plant", cases=4, seed=3)
 
 
 def test_own_plant_through_the_loop_and_run_study(tmp_path):
-    """A plant of one's own (`ActuatorLoss`) runs through `simulate` and `run_study(plant=)`:
+    """A plant of one's own (`ActuatorLoss`) runs through `run_study(plant=)` and `simulate`:
     at full efficiency it gives the built-in quadrotor's results to rounding (it steps the
     state array, not the quadrotor's tuple form), and the sampled true parameters reach it;
-    at 60 % efficiency the same case gives another, finite trajectory (one program for
-    both: the efficiency is an array of the plant)."""
+    through `simulate`, at 60 % efficiency the same case gives another, finite trajectory
+    than at full efficiency (one program for both: the efficiency is an array of the
+    plant)."""
     study = hj.parse_study(STUDY)
     ref = hj.run_study(study, tmp_path / "ref", chunk_size=4)
 
@@ -142,10 +143,10 @@ def test_own_plant_through_the_loop_and_run_study(tmp_path):
         plant = ActuatorLoss(inner=case.plant, efficiency=jnp.asarray(efficiency))
         return run(hj.paper_loop(), dataclasses.replace(case, plant=plant), cfg)
 
-    a, b, weak = run(hj.paper_loop(), case, cfg), own(1.0), own(0.6)
-    np.testing.assert_allclose(b.trajectory.state, a.trajectory.state, rtol=0, atol=1e-10)
+    full, weak = own(1.0), own(0.6)  # one program: the efficiency is an array
+    np.testing.assert_array_equal(full.trajectory.state[0], case.x0)
     assert int(weak.status) == 0 and np.all(np.isfinite(weak.trajectory.state))
-    gap = np.abs(np.asarray(weak.trajectory.state) - np.asarray(a.trajectory.state)).max()
+    gap = np.abs(np.asarray(weak.trajectory.state) - np.asarray(full.trajectory.state)).max()
     assert gap > 1e-2, gap  # the lost efficiency reaches the dynamics (0.24 here)
     with pytest.raises(ValueError, match="Case.x0 must have 14 entries"):
         hj.Case(plant=case.plant, x0=jnp.zeros(13))

@@ -73,7 +73,7 @@ def test_true_state_error_dynamics_at_1e_4():
     assert 0.85 < np.log10(dev3 / dev4) < 1.15
 
 
-def _perturbed_cases(n, seed=0):
+def _perturbed_cases(n, seed=0, noise_std=None):
     rng = np.random.default_rng(seed)
     cases = []
     for _ in range(n):
@@ -83,7 +83,7 @@ def _perturbed_cases(n, seed=0):
             Iy=1.2416 * (1 + 0.2 * rng.uniform(-1, 1)),
             Iz=1.2416 * (1 + 0.2 * rng.uniform(-1, 1)),
         )
-        cases.append(hj.paper_case("c", params=params))
+        cases.append(hj.paper_case("c", params=params, noise_std=noise_std))
     return hj.stack_cases(cases)
 
 
@@ -132,25 +132,10 @@ def test_vmap_matches_one_case_at_a_time(batch_1024):
         )
 
 
-def test_second_call_does_not_recompile():
-    cfg = hj.SimulationConfig(dt=1e-3, duration=0.2, log_every=20)
-    loop = hj.paper_loop()
-    traces = []
-
-    def counted(loop_, case_):
-        traces.append(1)
-        return hj.simulate(loop_, case_, cfg)
-
-    fn = jax.jit(jax.vmap(counted, in_axes=(None, 0)))
-    fn(loop, _perturbed_cases(4, seed=1))
-    fn(loop, _perturbed_cases(4, seed=2))
-    assert len(traces) == 1
-    out = fn(loop, _perturbed_cases(4, seed=3))
-    assert out.trajectory.state.dtype == jnp.float64
-
-
 def test_simulate_batch_second_call_does_not_retrace(monkeypatch):
-    """`simulate_batch` builds its jitted call per call; equinox's cache must serve it."""
+    """`simulate_batch` builds its jitted call per call; equinox's cache must serve it: a
+    second batch of the same shapes is neither traced nor compiled again, and the results
+    stay float64."""
     from hosmjax import _simulation
 
     traces = []
@@ -165,8 +150,9 @@ def test_simulate_batch_second_call_does_not_retrace(monkeypatch):
     loop = hj.paper_loop()
     hj.simulate_batch(loop=loop, cases=_perturbed_cases(3, seed=1), config=cfg)
     assert len(traces) == 1
-    hj.simulate_batch(loop=loop, cases=_perturbed_cases(3, seed=2), config=cfg)
+    out = hj.simulate_batch(loop=loop, cases=_perturbed_cases(3, seed=2), config=cfg)
     assert len(traces) == 1
+    assert out.trajectory.state.dtype == jnp.float64
 
 
 @pytest.mark.parametrize(
@@ -204,18 +190,21 @@ def test_bad_loop_options_name_the_field():
         hj.Case(noise_std=-0.1)
 
 
-def test_no_noise_stream_equals_zero_noise():
+def test_no_noise_stream_equals_zero_noise(batch_1024):
     """`Case(noise_std=None)` draws no random numbers and gives exactly the run with zero noise
-    (and a nonzero noise changes it)."""
-    cfg = hj.SimulationConfig(dt=1e-3, duration=0.05, log_every=10)
+    (and a nonzero noise changes it). The noise-free batch is the 1024-case fixture's (its
+    program compiled once); zero and nonzero noise are one program of their own."""
+    cases, clean = batch_1024
+    assert cases.noise_std is None
+    x = np.asarray(clean.trajectory.state)
     loop = hj.paper_loop()
-    runs = {
-        label: hj.simulate_batch(loop, hj.stack_cases([hj.paper_case("b", noise_std=s)]), cfg)
-        for label, s in (("none", None), ("zero", 0.0), ("noisy", 1e-4))
-    }
-    x = {k: np.asarray(r.trajectory.state) for k, r in runs.items()}
-    np.testing.assert_array_equal(x["none"], x["zero"])
-    assert np.max(np.abs(x["noisy"] - x["none"])) > 0
+    zero, noisy = (
+        np.asarray(hj.simulate_batch(loop, _perturbed_cases(1024, noise_std=s), _CFG)
+                   .trajectory.state)
+        for s in (0.0, 1e-4)
+    )  # fmt: skip
+    np.testing.assert_array_equal(zero, x)
+    assert np.max(np.abs(noisy - x)) > 0
 
 
 def test_measurement_noise_is_the_case_stream_at_each_step():

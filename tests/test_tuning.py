@@ -137,12 +137,14 @@ def test_reverse_gradient_matches_central_differences(small_problem):
     f = jax.jit(terms)
     np.testing.assert_allclose(f(flat), [jnp.mean(fo["values"]), jnp.mean(fo["chattering"])],
                                rtol=1e-12)  # fmt: skip
+    steps = (1e-4, 1e-5, 1e-6)
+    idx = (0, 3, 4, 6, 7, 12)  # gamma_1, gamma_4, alpha_1, the filter, both polynomials
+    # both terms' central differences from one pair of evaluations per index and step
+    fd = {(i, h): np.asarray(f(flat.at[i].add(h)) - f(flat.at[i].add(-h))) / (2 * h)
+          for i in idx for h in steps}  # fmt: skip
     for k, name in enumerate(grads):
-        for i in (0, 3, 4, 6, 7, 12):  # gamma_1, gamma_4, alpha_1, the filter, both polynomials
-            errs = []
-            for h in (1e-4, 1e-5, 1e-6):
-                fd = (f(flat.at[i].add(h))[k] - f(flat.at[i].add(-h))[k]) / (2 * h)
-                errs.append(abs(float(fd) / grads[name][i] - 1.0))
+        for i in idx:
+            errs = [abs(float(fd[i, h][k]) / grads[name][i] - 1.0) for h in steps]
             assert errs[-1] < 1e-5, (name, i, errs)
             # second order until the rounding floor (about 1e-7 here)
             assert errs[1] < max(errs[0] / 30, 1e-6), (name, i, errs)
@@ -294,11 +296,14 @@ def test_chattering_correction_is_a_newton_step_onto_the_limit(small_problem):
     d = v0.shape[0]
 
     @jax.jit
-    def chattering(rows):  # the exact mean chattering of each design in `rows`
+    def evaluate(rows):  # each design's exact per-case objectives and mean chattering
         designs = jax.vmap(lambda r: _combine(template, frozen, r))(jnp.repeat(rows, 2, axis=0))
-        _, tv = tuner.exact_objectives(designs, jax.tree_util.tree_map(
+        j, tv = tuner.exact_objectives(designs, jax.tree_util.tree_map(
             lambda x: jnp.tile(x, (rows.shape[0],) + (1,) * (x.ndim - 1)), cases))
-        return tv.reshape(rows.shape[0], 2).mean(1)
+        return j.reshape(rows.shape[0], 2), tv.reshape(rows.shape[0], 2)
+
+    def chattering(rows):
+        return evaluate(rows)[1].mean(1)
 
     h = 1e-3
     e = jnp.eye(d)
@@ -310,6 +315,10 @@ def test_chattering_correction_is_a_newton_step_onto_the_limit(small_problem):
     def chattering_at(v):  # one design, in the rows' program (one compilation)
         return float(chattering(rows.at[0].set(v))[0])
 
+    def exact(v):  # one design's exact batch objective, from its cases' rows
+        j, tv = evaluate(rows.at[0].set(v))
+        return float(tuner.batch(j[0], tv[0]))
+
     v1 = v0 + 0.05 * n / jnp.linalg.norm(n)  # a step up the chattering
     tv1 = chattering_at(v1)
     target = jnp.asarray(0.5 * (tv0 + tv1))
@@ -320,14 +329,11 @@ def test_chattering_correction_is_a_newton_step_onto_the_limit(small_problem):
     exact_c = chattering_at(moved)
     assert float(tv_c) == pytest.approx(exact_c, rel=1e-12)
     assert abs(exact_c - float(target)) < 0.1 * abs(tv1 - float(target))  # Newton: 2nd order
-    exact = eqx.filter_jit(tuner.exact_loss)
-    assert float(got) == pytest.approx(float(exact(_combine(template, frozen, moved), cases)),
-                                       rel=1e-12)  # fmt: skip
+    assert float(got) == pytest.approx(exact(moved), rel=1e-12)
     for t in (jnp.asarray(tv1 + 1.0), jnp.asarray(0.0)):  # below the target, or no target
         got, tv_c = value(tuner, template, frozen, v1, cases, n, t)
         assert float(tv_c) == pytest.approx(tv1, rel=1e-12)
-        assert float(got) == pytest.approx(float(exact(_combine(template, frozen, v1), cases)),
-                                           rel=1e-12)  # fmt: skip
+        assert float(got) == pytest.approx(exact(v1), rel=1e-12)
         assert _corrected_design(v1, tv1, n, t) is v1
 
 
