@@ -35,6 +35,10 @@ import dataclasses
 import json
 import time
 
+import equinox as eqx
+import jax
+import numpy as np
+
 import hosmjax as hj
 
 from ._claims import SWITCH_TIMES  # the estimation claim's horizon: up to the first switch
@@ -57,9 +61,9 @@ class Settings:
 
 FULL = Settings()
 QUICK = Settings(duration=3.0, log_every=20, fullrate_duration=3.0, quick=True)
-"""The quick settings: 3 s for every batch, so that the full-rate batch of the HOSM loop and
-the estimation batch (the same cases up to the first switch or the horizon) are one compiled
-program."""
+"""The quick settings: 3 s for every batch, so that the HOSM loop's full-rate, disturbance and
+estimation batches (every step logged, the same cases up to the first switch or the
+horizon) are one simulation (`_run_batches`)."""
 
 MAIN_CASES = (
     # (dataset name, scenario, reading, noisy)
@@ -85,19 +89,27 @@ DISTURBANCE_VARIABLES = ("disturbance_estimate", "lumped_disturbance", "final_st
 ESTIMATION_VARIABLES = ("estimate", "true_derivative", "final_status", "fail_time")
 
 
-def _batch(loop, cases, config, label, extra_attrs, log, variables=None):
-    t0 = time.perf_counter()
+def _simulate(loop, cases, config):
+    """The stacked cases (the scenario, reading and noise of each row of `cases`) and their
+    batch run."""
     stacked = hj.stack_cases(
         [
             hj.paper_case(s, reading=r, noise_std=NOISE_STD if noisy else 0.0, seed=1)
             for _, s, r, noisy in cases
         ]
     )
-    result = hj.simulate_batch(loop=loop, cases=stacked, config=config)
-    names = [c[0] for c in cases]
+    return stacked, hj.simulate_batch(loop=loop, cases=stacked, config=config)
+
+
+def _rows(tree, rows):
+    """The cases `rows` of a batched pytree (arrays as NumPy)."""
+    return jax.tree_util.tree_map(lambda a: np.asarray(a)[rows] if eqx.is_array(a) else a, tree)
+
+
+def _dataset(loop, cases, config, stacked, result, label, extra_attrs, variables=None):
     ds = hj.trajectory_dataset(
         result,
-        case_names=names,
+        case_names=[c[0] for c in cases],
         attrs={
             "loop": loop,
             "config": config,
@@ -110,12 +122,41 @@ def _batch(loop, cases, config, label, extra_attrs, log, variables=None):
     )
     if variables is not None:
         ds = ds[list(variables)]
-    ds = ds.assign_coords(noisy=("case", [bool(c[3]) for c in cases]))
-    log(
-        f"  {label}: {len(cases)} cases, {config.duration:g} s at dt={config.dt:g} s, "
-        f"log every {config.log_every} ({time.perf_counter() - t0:.1f} s incl. compile)"
-    )
-    return ds
+    return ds.assign_coords(noisy=("case", [bool(c[3]) for c in cases]))
+
+
+def _run_batches(specs, extra_attrs, log) -> dict:
+    """The datasets of `specs` (``(label, loop, cases, config, variables)`` each). Batches of
+    one loop and one configuration are one simulation of all their cases, each batch taking
+    its own rows: with the quick settings the HOSM loop's full-rate, disturbance and
+    estimation batches (3 s each, every step logged); with the full settings every batch
+    has a configuration of its own."""
+    groups: dict = {}
+    for _, loop, cases, config, _ in specs:
+        group = groups.setdefault((id(loop), config), [])
+        group += [c for c in cases if c not in group]
+    runs, out = {}, {}
+    for label, loop, cases, config, variables in specs:
+        key = (id(loop), config)
+        t0 = time.perf_counter()
+        if key not in runs:
+            runs[key] = (groups[key], *_simulate(loop, groups[key], config))
+            how = f"{time.perf_counter() - t0:.1f} s incl. compile"
+            if len(groups[key]) > len(cases):
+                how += f", with the {len(groups[key]) - len(cases)} more cases of later batches"
+        else:
+            how = "simulated with an earlier batch"
+        done, stacked, result = runs[key]
+        rows = np.asarray([done.index(c) for c in cases])
+        if len(rows) < len(done) or list(rows) != list(range(len(done))):
+            stacked, result = _rows(stacked, rows), _rows(result, rows)
+        out[label] = _dataset(loop, cases, config, stacked, result, label, extra_attrs,
+                              variables)  # fmt: skip
+        log(
+            f"  {label}: {len(cases)} cases, {config.duration:g} s at dt={config.dt:g} s, "
+            f"log every {config.log_every} ({how})"
+        )
+    return out
 
 
 def gains_attrs(gains, source: str | None = None) -> dict:
@@ -156,23 +197,16 @@ def simulate_all(settings: Settings, log=print, *, gains=None) -> dict:
     if tuned is not None:
         hosm, nocomp, fd = (tuned.apply(lp) for lp in (hosm, nocomp, fd))
         log(f"  tuned gains from {extra['gains_source']}")
-    out = {}
-    out["main"] = _batch(hosm, MAIN_CASES, main_cfg, "main", extra, log)
-    out["hosm_fullrate"] = _batch(hosm, FULLRATE_CASES, full_cfg, "hosm_fullrate", extra, log)
-    out["hosm_nocomp_fullrate"] = _batch(
-        nocomp, FULLRATE_CASES, full_cfg, "hosm_nocomp_fullrate", extra, log
-    )
-    out["fd_fullrate"] = _batch(fd, FULLRATE_CASES, full_cfg, "fd_fullrate", extra, log)
     dist_cfg = hj.paper_config(duration=settings.duration, dt=settings.dt, log_every=1)
-    out["disturbance_fullrate"] = _batch(
-        hosm, DISTURBANCE_CASES, dist_cfg, "disturbance_fullrate", extra, log,
-        variables=DISTURBANCE_VARIABLES,
-    )  # fmt: skip
     est_cfg = hj.paper_config(
         duration=min(SWITCH_TIMES[0], settings.duration), dt=settings.dt, log_every=1
     )
-    out["estimation_fullrate"] = _batch(
-        hosm, FULLRATE_CASES, est_cfg, "estimation_fullrate", extra, log,
-        variables=ESTIMATION_VARIABLES,
-    )  # fmt: skip
-    return out
+    specs = [
+        ("main", hosm, MAIN_CASES, main_cfg, None),
+        ("hosm_fullrate", hosm, FULLRATE_CASES, full_cfg, None),
+        ("hosm_nocomp_fullrate", nocomp, FULLRATE_CASES, full_cfg, None),
+        ("fd_fullrate", fd, FULLRATE_CASES, full_cfg, None),
+        ("disturbance_fullrate", hosm, DISTURBANCE_CASES, dist_cfg, DISTURBANCE_VARIABLES),
+        ("estimation_fullrate", hosm, FULLRATE_CASES, est_cfg, ESTIMATION_VARIABLES),
+    ]
+    return _run_batches(specs, extra, log)

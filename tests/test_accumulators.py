@@ -42,12 +42,20 @@ def trajectory():
     return loop, case, tr
 
 
-def test_tuning_metrics_match_the_logged_trajectory(trajectory):
+@pytest.fixture(scope="module")
+def tuning_run(trajectory):
+    """`run_metrics` (the tuning objective's chain) on the same case (one program for both
+    tests that read it)."""
+    loop, case, _ = trajectory
+    return jax.jit(lambda: hj.run_metrics(loop, case, CFG, SETTLE, None, False))()
+
+
+def test_tuning_metrics_match_the_logged_trajectory(trajectory, tuning_run):
     """`run_metrics` (the tuning objective's chain) against NumPy sums over every logged
     step: window mean of the squared position error and its peak norm, the estimation
     error and effort of every step, the rotor forces' total variation per second."""
-    loop, case, tr = trajectory
-    m = jax.jit(lambda: hj.run_metrics(loop, case, CFG, SETTLE, None, False))()
+    _, _, tr = trajectory
+    m = tuning_run
     n = CFG.n_steps
     k = np.arange(n)
     win = k * CFG.dt >= SETTLE
@@ -64,7 +72,7 @@ def test_tuning_metrics_match_the_logged_trajectory(trajectory):
     assert not bool(m.failed) and float(m.lost_fraction) == 0.0
 
 
-def test_monte_carlo_and_tuning_share_their_accumulators(trajectory):
+def test_monte_carlo_and_tuning_share_their_accumulators(trajectory, tuning_run):
     """The values both chains hold come from the same classes: on a running case the tuning
     objective's tracking and chattering are the Monte Carlo metrics' (to rounding), and the
     chains' states hold the same sums."""
@@ -76,7 +84,7 @@ def test_monte_carlo_and_tuning_share_their_accumulators(trajectory):
     np.testing.assert_array_equal(acc_mc[0]["sum_e2"], acc_t[0]["sum_e2"])  # TrackingError
     np.testing.assert_array_equal(v_mc["rotor_force_tv"], v_t["rotor_force_tv"])
     np.testing.assert_array_equal(v_mc["tracking_rms_position"], v_t["tracking_rms_position"])
-    m = jax.jit(lambda: hj.run_metrics(loop, case, CFG, SETTLE, None, False))()
+    m = tuning_run
     np.testing.assert_allclose(m.chattering * CFG.duration, np.sum(v_mc["rotor_force_tv"]),
                                rtol=1e-13)  # fmt: skip
     np.testing.assert_allclose(m.mse_tracking, v_mc["tracking_rms_position"] ** 2, rtol=1e-12)
