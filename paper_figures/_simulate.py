@@ -138,17 +138,18 @@ def _run_batches(specs, extra_attrs, log) -> dict:
     runs, out = {}, {}
     for label, loop, cases, config, variables in specs:
         key = (id(loop), config)
+        done = groups[key]
         t0 = time.perf_counter()
         if key not in runs:
-            runs[key] = (groups[key], *_simulate(loop, groups[key], config))
+            runs[key] = _simulate(loop, done, config)
             how = f"{time.perf_counter() - t0:.1f} s incl. compile"
-            if len(groups[key]) > len(cases):
-                how += f", with the {len(groups[key]) - len(cases)} more cases of later batches"
+            if len(done) > len(cases):
+                how += f", with the {len(done) - len(cases)} more cases of later batches"
         else:
             how = "simulated with an earlier batch"
-        done, stacked, result = runs[key]
-        rows = np.asarray([done.index(c) for c in cases])
-        if len(rows) < len(done) or list(rows) != list(range(len(done))):
+        stacked, result = runs[key]
+        if list(cases) != done:
+            rows = np.asarray([done.index(c) for c in cases])
             stacked, result = _rows(stacked, rows), _rows(result, rows)
         out[label] = _dataset(loop, cases, config, stacked, result, label, extra_attrs,
                               variables)  # fmt: skip

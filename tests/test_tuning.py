@@ -302,38 +302,32 @@ def test_chattering_correction_is_a_newton_step_onto_the_limit(small_problem):
             lambda x: jnp.tile(x, (rows.shape[0],) + (1,) * (x.ndim - 1)), cases))
         return j.reshape(rows.shape[0], 2), tv.reshape(rows.shape[0], 2)
 
-    def chattering(rows):
-        return evaluate(rows)[1].mean(1)
-
     h = 1e-3
     e = jnp.eye(d)
     rows = jnp.concatenate([v0 + h * e, v0 - h * e, v0[None]])
-    tv = chattering(rows)
+    tv = evaluate(rows)[1].mean(1)
     n = (tv[:d] - tv[d : 2 * d]) / (2 * h)
     tv0 = float(tv[-1])
 
-    def chattering_at(v):  # one design, in the rows' program (one compilation)
-        return float(chattering(rows.at[0].set(v))[0])
-
-    def exact(v):  # one design's exact batch objective, from its cases' rows
+    def exact_at(v):  # one design's exact batch objective and chattering, in the rows' program
         j, tv = evaluate(rows.at[0].set(v))
-        return float(tuner.batch(j[0], tv[0]))
+        return float(tuner.batch(j[0], tv[0])), float(tv[0].mean())
 
     v1 = v0 + 0.05 * n / jnp.linalg.norm(n)  # a step up the chattering
-    tv1 = chattering_at(v1)
+    exact_1, tv1 = exact_at(v1)
     target = jnp.asarray(0.5 * (tv0 + tv1))
     value = eqx.filter_jit(_corrected_value)
     got, tv_c = value(tuner, template, frozen, v1, cases, n, target)
     moved = _corrected_design(v1, tv1, n, target)
     assert float(jnp.linalg.norm(moved - v1)) > 0
-    exact_c = chattering_at(moved)
+    exact_m, exact_c = exact_at(moved)
     assert float(tv_c) == pytest.approx(exact_c, rel=1e-12)
     assert abs(exact_c - float(target)) < 0.1 * abs(tv1 - float(target))  # Newton: 2nd order
-    assert float(got) == pytest.approx(exact(moved), rel=1e-12)
+    assert float(got) == pytest.approx(exact_m, rel=1e-12)
     for t in (jnp.asarray(tv1 + 1.0), jnp.asarray(0.0)):  # below the target, or no target
         got, tv_c = value(tuner, template, frozen, v1, cases, n, t)
         assert float(tv_c) == pytest.approx(tv1, rel=1e-12)
-        assert float(got) == pytest.approx(exact(v1), rel=1e-12)
+        assert float(got) == pytest.approx(exact_1, rel=1e-12)
         assert _corrected_design(v1, tv1, n, t) is v1
 
 
