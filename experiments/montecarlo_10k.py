@@ -13,6 +13,7 @@ the compilation; the throughput is also reported without it.
 from __future__ import annotations
 
 import argparse
+import re
 import resource
 import time
 from pathlib import Path
@@ -23,6 +24,7 @@ from hosmjax import load_study, parse_study, report, run_study
 
 jax.config.update("jax_enable_x64", True)  # hosmjax computes in float64
 
+CHUNK_NAME = re.compile(r"cases_(\d+)_(\d+)\.nc$")
 STUDY = Path(__file__).resolve().parents[1] / "sweeps" / "montecarlo_10k.toml"
 
 
@@ -43,28 +45,23 @@ def main(argv=None) -> int:
         )
         study = parse_study(text)
     t0 = time.perf_counter()
-    times = []
-
-    import hosmjax._montecarlo as mc
-
-    write = mc.write_dataset
-
-    def timed_write(ds, path):  # time stamps of finished chunks
-        out = write(ds, path)
-        if "cases_" in str(path):
-            times.append((time.perf_counter(), ds.case.size))
-        return out
-
-    mc.write_dataset = timed_write
+    start = time.time()
     run_study(study, args.out, chunk_size=args.chunk_size, resume=args.resume,
               force=args.force, progress=True)  # fmt: skip
+    # the chunks this run wrote, by their files' modification times (one file per chunk,
+    # written when the chunk is finished), as (seconds since the start, cases)
+    times = sorted(
+        (p.stat().st_mtime - start, int(m[2]) - int(m[1]))
+        for p in (Path(args.out) / "chunks").glob("cases_*.nc")
+        if (m := CHUNK_NAME.search(p.name)) and p.stat().st_mtime >= start
+    )
     wall = time.perf_counter() - t0
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     n = study.n_cases
     print(f"{n} cases in {wall:.1f} s: {n / wall:.2f} cases/s (including compilation)")
     if len(times) >= 2:
         steady = (times[-1][0] - times[0][0]) / sum(c for _, c in times[1:])
-        compile_and_first = times[0][0] - t0
+        compile_and_first = times[0][0]
         print(f"steady state: {steady:.3f} s/case, {1 / steady:.2f} cases/s "
               f"(first chunk incl. compilation: {compile_and_first:.1f} s)")  # fmt: skip
         est = compile_and_first + steady * full.n_cases

@@ -4,7 +4,7 @@ The loop is `hj.paper_loop()` (HOSM observer as derivative source, reconstructed
 state, disturbance compensation) with cases `hj.paper_case("b", params=...)`, batched over
 N cases in a components-first layout (every signal is an array of shape `(..., N)`, so each
 state component is one contiguous row and every operation is one vectorized call). Per
-sampling instant $t_k = k\,dt$ it does what `hosmjax._simulation.control_step(..., log=False)`
+sampling instant $t_k = k\,dt$ it does what `hj.control_step(..., log=False)`
 does for that configuration:
 
 1. reference derivatives $y_d^{(i)}(t_k)$, $i = 0..4$, of `SmoothReference` in closed form
@@ -589,7 +589,7 @@ def check_against_hosmjax(n_cases: int = 8, duration: float = 0.5, dt: float = 1
     against `hj.simulate_batch(hj.paper_loop(), hosmjax_cases(n_cases), ...)` (and with the
     structured inner solve), the cases, the design, the Lie terms at random states against
     `hj.lie_terms` (relative), and one plant step with the disturbance on against
-    `hosmjax._simulation.plant_step`."""
+    `hj.plant_step`."""
     import jax
     import jax.numpy as jnp
 
