@@ -18,6 +18,7 @@ that step on, so it can never corrupt the other cases of a `vmap`-ed batch.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import diffrax
@@ -449,6 +450,56 @@ def _signals(
     )
 
 
+def _batched_like(tree: PyTree, ref: PyTree) -> PyTree:
+    """`tree` with the same values, and under `jax.vmap` batched wherever any numeric leaf of
+    `ref` is: each leaf is selected from itself by a predicate on `ref`'s leaves, which XLA
+    folds away.
+
+    For the initial carry of a `lax.scan` whose body is batched: a carry leaf that starts as
+    a constant (a status, an accumulator's zero) but leaves the body batched makes JAX batch
+    the body again, and the loop's nested scans multiply that. A carry that is batched from
+    the start has each body batched once."""
+    firsts = [
+        jnp.ravel(a)[0]
+        for a in jax.tree_util.tree_leaves(ref)
+        if eqx.is_array(a) and a.size and not jax.dtypes.issubdtype(a.dtype, jax.dtypes.prng_key)
+    ]
+    p = functools.reduce(jnp.logical_or, [x == 0 for x in firsts], jnp.asarray(False))
+
+    def follow(a):
+        a = jnp.asarray(a)
+        return a if jax.dtypes.issubdtype(a.dtype, jax.dtypes.prng_key) else jnp.where(p, a, a)
+
+    return jax.tree_util.tree_map(follow, tree)
+
+
+@jax.custom_jvp
+def _differentiated_like(tree: PyTree, ref: PyTree) -> PyTree:
+    """`tree` unchanged, with a tangent (zero) wherever `ref` has one: under `jax.jvp` and
+    reverse mode, an initial carry that does not depend on what is differentiated (the plant
+    state from the case, the observer started from it, an accumulator's zero) but leaves a
+    `lax.scan`'s body with a tangent makes JAX differentiate the body again, as with
+    batching (`_batched_like`)."""
+    del ref
+    return tree
+
+
+@_differentiated_like.defjvp
+def _differentiated_like_jvp(primals, tangents):
+    # the zero tangent is made a function of `ref`'s, so that JAX sees it as one
+    floats = [
+        jnp.ravel(t)[0]
+        for t in jax.tree_util.tree_leaves(tangents[1])
+        if eqx.is_array(t) and t.size and jnp.issubdtype(t.dtype, jnp.inexact)
+    ]
+    zero = 0.0 * functools.reduce(jnp.add, floats, jnp.zeros((), jnp.float64))
+
+    def follow(t):
+        return t + zero.astype(t.dtype) if jnp.issubdtype(t.dtype, jnp.inexact) else t
+
+    return primals[0], jax.tree_util.tree_map(follow, tangents[0])
+
+
 def _logged_block(step, carry, k0, every: int, fast=None, hold=None):
     r"""Steps $k_0, \dots, k_0 + $ `every` $- 1$ of `step(carry, k) -> (carry, record)` in one
     `lax.scan`, keeping the record of step `hold` (default $k_0$; selected with `where`). The
@@ -480,7 +531,8 @@ def _logged_block(step, carry, k0, every: int, fast=None, hold=None):
             jax.tree_util.tree_map(lambda a: jnp.full(a.shape, jnp.inf, a.dtype), fast_shapes),
             jax.tree_util.tree_map(lambda a: jnp.full(a.shape, -jnp.inf, a.dtype), fast_shapes),
         )
-    (carry, held, ext), _ = jax.lax.scan(inner, (carry, held0, ext0), k0 + jnp.arange(every))
+    init = _batched_like((carry, held0, ext0), carry)
+    (carry, held, ext), _ = jax.lax.scan(inner, init, k0 + jnp.arange(every))
     return carry, held, ext
 
 
@@ -504,7 +556,7 @@ def initial_state(
         if process is None
         else process.init(jax.random.fold_in(case.key, 2))
     )
-    return LoopState(
+    state = LoopState(
         x=case.x0,
         observer=obs,
         wind_state=wind0,
@@ -512,6 +564,7 @@ def initial_state(
         fail_time=jnp.asarray(jnp.inf, jnp.float64),
         noise=_noise(case, 0),
     )
+    return _batched_like(state, (loop, case))
 
 
 def simulate(loop: ClosedLoop, case: Case, config: SimulationConfig) -> SimulationResult:

@@ -128,6 +128,8 @@ from ._simulation import (
     Case,
     ClosedLoop,
     SimulationConfig,
+    _batched_like,
+    _differentiated_like,
     control_step,
     initial_state,
     wind_process,
@@ -223,8 +225,11 @@ def run_metrics(
 
     if checkpoint and segment < n:
         seg = jax.checkpoint(seg)
-    (final, acc), _ = jax.lax.scan(seg, (initial_state(loop, case, process), metric.init()),
-                                   jnp.arange(n // segment))  # fmt: skip
+    state = initial_state(loop, case, process)
+    x, obs, acc = _differentiated_like((state.x, state.observer, metric.init()), loop)
+    c0 = _batched_like((eqx.tree_at(lambda s: (s.x, s.observer), state, (x, obs)), acc),
+                       (loop, case))  # fmt: skip
+    (final, acc), _ = jax.lax.scan(seg, c0, jnp.arange(n // segment))
     values = metric.finalize(acc, final.status, final.fail_time, config)
     duration = n * config.dt
     failed = final.status != Status.OK

@@ -1,5 +1,7 @@
 """The sampled-data closed loop: error dynamics, batching, per-case status."""
 
+import collections
+
 import diffrax
 import equinox as eqx
 import jax
@@ -132,6 +134,24 @@ def test_vmap_matches_one_case_at_a_time(batch_1024):
         )
 
 
+def _count_batched_jaxprs(monkeypatch) -> collections.Counter:
+    """How often JAX batches a jaxpr of each size (its number of equations) from here on,
+    through JAX's own `batching.batch_jaxpr` (the test is skipped where JAX has no such
+    function)."""
+    batching = pytest.importorskip("jax._src.interpreters.batching")
+    if not hasattr(batching, "batch_jaxpr"):
+        pytest.skip("this JAX has no batching.batch_jaxpr")
+    counts = collections.Counter()
+    original = batching.batch_jaxpr
+
+    def counted(closed_jaxpr, *args, **kwargs):
+        counts[len(closed_jaxpr.jaxpr.eqns)] += 1
+        return original(closed_jaxpr, *args, **kwargs)
+
+    monkeypatch.setattr(batching, "batch_jaxpr", counted)
+    return counts
+
+
 def test_simulate_batch_second_call_does_not_retrace(monkeypatch):
     """`simulate_batch` builds its jitted call per call; equinox's cache must serve it: a
     second batch of the same shapes is neither traced nor compiled again, and the results
@@ -148,8 +168,14 @@ def test_simulate_batch_second_call_does_not_retrace(monkeypatch):
     monkeypatch.setattr(_simulation, "simulate", counted)
     cfg = hj.SimulationConfig(dt=1e-3, duration=0.03, log_every=15)  # used by no other test
     loop = hj.paper_loop()
+    batched = _count_batched_jaxprs(monkeypatch)
     hj.simulate_batch(loop=loop, cases=_perturbed_cases(3, seed=1), config=cfg)
     assert len(traces) == 1
+    # the loop's scan bodies (the logging block, the step) are batched once each: their
+    # initial carry is batched from the start (`_batched_like`), so that JAX's scan batching
+    # finds its fixed point at once (before, the block was batched twice, the step 5 times)
+    large = {n: k for n, k in batched.items() if n >= 500}
+    assert len(large) >= 2 and all(k == 1 for k in large.values()), batched
     out = hj.simulate_batch(loop=loop, cases=_perturbed_cases(3, seed=2), config=cfg)
     assert len(traces) == 1
     assert out.trajectory.state.dtype == jnp.float64
