@@ -464,7 +464,7 @@ def _batched_like(tree: PyTree, ref: PyTree) -> PyTree:
         for a in jax.tree_util.tree_leaves(ref)
         if eqx.is_array(a) and a.size and not jax.dtypes.issubdtype(a.dtype, jax.dtypes.prng_key)
     ]
-    p = functools.reduce(jnp.logical_or, [x == 0 for x in firsts], jnp.asarray(False))
+    p = functools.reduce(jnp.logical_or, [x.astype(bool) for x in firsts], jnp.asarray(False))
 
     def follow(a):
         a = jnp.asarray(a)
@@ -488,7 +488,7 @@ def _differentiated_like(tree: PyTree, ref: PyTree) -> PyTree:
 def _differentiated_like_jvp(primals, tangents):
     # the zero tangent is made a function of `ref`'s, so that JAX sees it as one
     floats = [
-        jnp.ravel(t)[0]
+        jnp.ravel(t)[0].astype(jnp.float64)
         for t in jax.tree_util.tree_leaves(tangents[1])
         if eqx.is_array(t) and t.size and jnp.issubdtype(t.dtype, jnp.inexact)
     ]
