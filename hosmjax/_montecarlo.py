@@ -328,7 +328,7 @@ def case_metrics(
         acc = metric.update_logged(acc, signals, signals.t, alive)
         return (carry, acc), e_start
 
-    c0 = _batched_like((initial_state(loop, case, process), metric.init()), (loop, case))
+    c0 = (initial_state(loop, case, process), _batched_like(metric.init(), (loop, case)))
     steps = jnp.asarray(decimated_steps(config.n_logs, every))
     (final, acc), trace = jax.lax.scan(block, c0, (jnp.arange(config.n_logs), steps))
     values = metric.finalize(acc, final.status, final.fail_time, config)

@@ -227,8 +227,8 @@ def run_metrics(
         seg = jax.checkpoint(seg)
     state = initial_state(loop, case, process)
     x, obs, acc = _differentiated_like((state.x, state.observer, metric.init()), loop)
-    c0 = _batched_like((eqx.tree_at(lambda s: (s.x, s.observer), state, (x, obs)), acc),
-                       (loop, case))  # fmt: skip
+    c0 = (eqx.tree_at(lambda s: (s.x, s.observer), state, (x, obs)),
+          _batched_like(acc, (loop, case)))  # fmt: skip
     (final, acc), _ = jax.lax.scan(seg, c0, jnp.arange(n // segment))
     values = metric.finalize(acc, final.status, final.fail_time, config)
     duration = n * config.dt
