@@ -20,6 +20,8 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Callable
+from typing import Any
 
 import diffrax
 import equinox as eqx
@@ -450,6 +452,16 @@ def _signals(
     )
 
 
+def _first_elements(tree: PyTree, keep: Callable[[Any], bool]) -> list[Array]:
+    """The first element of each non-empty array leaf of `tree` whose dtype `keep` accepts:
+    a scalar that is batched (or has a tangent) exactly when its leaf is."""
+    return [
+        jnp.ravel(a)[0]
+        for a in jax.tree_util.tree_leaves(tree)
+        if eqx.is_array(a) and a.size and keep(a.dtype)
+    ]
+
+
 def _batched_like(tree: PyTree, ref: PyTree) -> PyTree:
     """`tree` with the same values, and under `jax.vmap` batched wherever any numeric leaf of
     `ref` is: each leaf is selected from itself by a predicate on `ref`'s leaves, which XLA
@@ -459,11 +471,7 @@ def _batched_like(tree: PyTree, ref: PyTree) -> PyTree:
     a constant (a status, an accumulator's zero) but leaves the body batched makes JAX batch
     the body again, and the loop's nested scans multiply that. A carry that is batched from
     the start has each body batched once."""
-    firsts = [
-        jnp.ravel(a)[0]
-        for a in jax.tree_util.tree_leaves(ref)
-        if eqx.is_array(a) and a.size and not jax.dtypes.issubdtype(a.dtype, jax.dtypes.prng_key)
-    ]
+    firsts = _first_elements(ref, lambda d: not jax.dtypes.issubdtype(d, jax.dtypes.prng_key))
     p = functools.reduce(jnp.logical_or, [x.astype(bool) for x in firsts], jnp.asarray(False))
 
     def follow(a):
@@ -488,9 +496,8 @@ def _differentiated_like(tree: PyTree, ref: PyTree) -> PyTree:
 def _differentiated_like_jvp(primals, tangents):
     # the zero tangent is made a function of `ref`'s, so that JAX sees it as one
     floats = [
-        jnp.ravel(t)[0].astype(jnp.float64)
-        for t in jax.tree_util.tree_leaves(tangents[1])
-        if eqx.is_array(t) and t.size and jnp.issubdtype(t.dtype, jnp.inexact)
+        t.astype(jnp.float64)
+        for t in _first_elements(tangents[1], lambda d: jnp.issubdtype(d, jnp.inexact))
     ]
     zero = 0.0 * functools.reduce(jnp.add, floats, jnp.zeros((), jnp.float64))
 

@@ -2,7 +2,8 @@ r"""Tracing, lowering and XLA compile time of the library's three kinds of close
 program, read from JAX's compilation log (`jax_log_compiles`):
 
 - ``loop``: `simulate_batch` of `paper_loop()` on scenarios (b) and (c), 0.05 s at dt = 1 ms;
-- ``montecarlo``: the chunk program of a 3-case study with a noise grid (`run_study`);
+- ``montecarlo``: the chunk program of a 3-case study with a noise grid (`run_study` of
+  `sweeps/trace_bench.toml`);
 - ``gradient``: the reverse-mode gradient of the tuning objective (`Tuner.value_and_grad`),
   2 cases x 0.2 s at dt = 2 ms.
 
@@ -25,6 +26,7 @@ import logging
 import re
 import tempfile
 import time
+from pathlib import Path
 
 import equinox as eqx
 import jax
@@ -32,30 +34,7 @@ import numpy as np
 
 import hosmjax as hj
 
-STUDY = """
-[study]
-name = "bench_trace"
-cases = 3
-seed = 5
-scenario = "b"
-log_cases = 0
-
-[simulation]
-dt = 0.002
-duration = 1.0
-
-[metrics]
-settle_time = 0.5
-
-[plant]
-m = {dist = "normal", mean = 2.0, std = 0.1}
-
-[disturbance.sinusoid]
-switch_time = 0.3
-
-[noise]
-std = {grid = [0.0, 1e-4]}
-"""
+STUDY = Path(__file__).resolve().parents[2] / "sweeps" / "trace_bench.toml"
 
 
 def run(kind: str) -> str:
@@ -65,7 +44,7 @@ def run(kind: str) -> str:
         config = hj.SimulationConfig(dt=1e-3, duration=0.05, log_every=10)
         out = hj.simulate_batch(loop=hj.paper_loop(), cases=cases, config=config)
     elif kind == "montecarlo":
-        out = hj.run_study(hj.parse_study(STUDY), tempfile.mkdtemp(), chunk_size=3)
+        out = hj.run_study(hj.load_study(STUDY), tempfile.mkdtemp(), chunk_size=3)
         out = [out[name].values for name in sorted(out.data_vars)]
     else:
         cases = hj.stack_cases([hj.paper_case("b"), hj.paper_case("c")])
