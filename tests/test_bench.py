@@ -1,6 +1,7 @@
 """The benchmark suite behind `hosmjax bench` (a smoke run; slow: it compiles the full loop)."""
 
 import json
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -29,7 +30,12 @@ def test_bench_quick_writes_the_table(tmp_path):
     }
     assert all(r["case_steps_per_s"] > 0 for r in data["bounds"])
     assert {r["solver"] for r in data["montecarlo"]} == {"rk4", "unrolled_rk4"}
-    assert all(r["steady_case_steps_per_s"] > 0 for r in data["montecarlo"])
+    # the steady throughput is a difference of two horizons' times: positive where it is
+    # resolved (larger than their spread), NaN where it is not, never a negative rate
+    for r in data["montecarlo"]:
+        assert r["end_to_end_case_steps_per_s"] > 0, r
+        rate = r["steady_case_steps_per_s"]
+        assert rate > 0 if r["steady_resolved"] else math.isnan(rate), r
     assert data["roofline"]["flops_per_case_step"] > 1000  # the loop step's work, not a stub
     assert data["roofline"]["kernels_per_step"] > 10
     assert {r["n_cases"] for r in data["loop_vs_bound"]} == {1, 64}

@@ -11,7 +11,10 @@ once, then timed warm (`repeats` calls, median), and the steady throughput is
 $$N\,(n_2 - n_1) / (t_2 - t_1)$$
 
 with $n_i$ the steps of horizon $i$ and $t_i$ its median wall time. Each solver of the
-plant (the study key ``simulation.solver``) is measured the same way.
+plant (the study key ``simulation.solver``) is measured the same way. Where $t_2 - t_1$ is no
+larger than the two horizons' spreads (the range of each one's timed calls, added), the
+difference is noise, not the steps between them: the steady throughput is then NaN and the
+row says ``steady_resolved: false`` (take longer horizons or a quieter machine).
 
 The roofline line (`step_cost`): XLA's cost analysis of one control step of the same loop
 (`control_step` vmapped over the cases, compiled alone, with the unrolled solver so that the
@@ -36,6 +39,7 @@ hj.split_host_devices()  # one XLA device per core, before JAX starts
 
 import argparse  # noqa: E402
 import json  # noqa: E402
+import math  # noqa: E402
 import statistics  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -154,20 +158,31 @@ def measure(
     for solver in solvers:
         short, long = (_time_study(n, h, solver, repeats, n_devices, noise) for h in horizons)
         steps = long["n_steps"] - short["n_steps"]
-        rate = n * steps / (long["median_s"] - short["median_s"])
+        diff = long["median_s"] - short["median_s"]
+        spread = sum(max(h["times_s"]) - min(h["times_s"]) for h in (short, long))
+        resolved = steps > 0 and diff > spread
+        rate = n * steps / diff if resolved else math.nan
         end_to_end = n * long["n_steps"] / long["median_s"]
         rows.append(dict(
             solver=solver, n_cases=n, n_devices=n_devices, horizons=list(horizons), noise_std=noise,
-            steady_case_steps_per_s=rate, end_to_end_case_steps_per_s=end_to_end,
-            short=short, long=long,
+            steady_case_steps_per_s=rate, steady_resolved=resolved,
+            end_to_end_case_steps_per_s=end_to_end, short=short, long=long,
         ))  # fmt: skip
+        note = "" if resolved else (f"  (unresolved: {diff * 1e3:.1f} ms between the horizons, "
+                                    f"their spread {spread * 1e3:.1f} ms)")  # fmt: skip
         print(
-            f"  {solver:13s} N={n} ({n_devices} dev)  steady {rate / 1e6:6.3f} M case-steps/s"
+            f"  {solver:13s} N={n} ({n_devices} dev)  steady {rate / 1e6:6.3f} M case-steps/s{note}"
             f"  end to end ({horizons[1]:g} s) {end_to_end / 1e6:6.3f} M"
             f"  first call {long['first_call_s']:5.1f} s  failed {long['failed']}",
             flush=True,
         )
     return rows
+
+
+def fastest(rows: list[dict]) -> float:
+    """The highest resolved steady throughput of `rows` (NaN where none is resolved)."""
+    rates = [r["steady_case_steps_per_s"] for r in rows if r["steady_resolved"]]
+    return max(rates, default=math.nan)
 
 
 def main(argv=None) -> int:
@@ -184,8 +199,7 @@ def main(argv=None) -> int:
         p.error(f"--noise must be >= 0 (m, rad); got {a.noise}")
     print(f"Monte Carlo engine, steady state ({a.horizons[1]:g} s minus {a.horizons[0]:g} s):")
     rows = measure(a.n, a.solvers, tuple(a.horizons), a.repeats, noise=a.noise)
-    fast = max(rows, key=lambda r: r["steady_case_steps_per_s"])
-    line = roofline(a.n, fast["steady_case_steps_per_s"])
+    line = roofline(a.n, fastest(rows))
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(dict(jax=jax.__version__, rows=rows, roofline=line), indent=2))

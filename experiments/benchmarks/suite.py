@@ -359,13 +359,12 @@ def main(argv=None) -> int:
         import bench_montecarlo
 
         n_mc = 256 if a.quick else 4096
-        horizons = (0.05, 0.1) if a.quick else (1.0, 5.0)
+        horizons = (0.1, 1.0) if a.quick else (1.0, 5.0)
         print(f"Monte Carlo engine, steady state ({horizons[1]:g} s minus {horizons[0]:g} s):",
               flush=True)  # fmt: skip
         rows = bench_montecarlo.measure(n_mc, list(hj.SOLVERS), horizons, a.repeats)
-        fast = max(rows, key=lambda r: r["steady_case_steps_per_s"])
         results["montecarlo"] = rows
-        results["roofline"] = bench_montecarlo.roofline(n_mc, fast["steady_case_steps_per_s"])
+        results["roofline"] = bench_montecarlo.roofline(n_mc, bench_montecarlo.fastest(rows))
     if "stages" in a.sections:
         print(f"stages (N = {n_stage}, one device):", flush=True)
         results["stages"] = bench_stage_breakdown(n_stage, 10 if a.quick else 50, a.repeats)
