@@ -34,7 +34,6 @@ _EXPORTS = {
         "monte_carlo_metrics",
     ),
     "._cluster": (
-        "COMPILE_CACHE",
         "cluster_client",
         "run_study_dask",
     ),
@@ -47,7 +46,9 @@ _EXPORTS = {
     ),
     "._compile": (
         "COMPILER_OPTIONS",
+        "COMPILE_CACHE",
         "backend_compiler_options",
+        "use_compilation_cache",
     ),
     "._controller": (
         "AbstractController",
@@ -288,7 +289,6 @@ if TYPE_CHECKING:
         monte_carlo_metrics,
     )
     from ._cluster import (
-        COMPILE_CACHE,
         cluster_client,
         run_study_dask,
     )
@@ -300,8 +300,10 @@ if TYPE_CHECKING:
         run_compare,
     )
     from ._compile import (
+        COMPILE_CACHE,
         COMPILER_OPTIONS,
         backend_compiler_options,
+        use_compilation_cache,
     )
     from ._controller import (
         AbstractController,
@@ -690,6 +692,7 @@ __all__ = [
     "tune_random",
     "tuning_metrics",
     "tuning_problem",
+    "use_compilation_cache",
     "wind_process",
     "write_dataset",
     "zeroth_order_samples",

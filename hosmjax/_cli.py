@@ -115,6 +115,7 @@ def _cmd_figures(args) -> int:
     argv = ["--out", str(Path(args.out).resolve())] + (["--quick"] if args.quick else [])
     argv += ["--force"] if args.force else []
     argv += ["--gains", str(Path(args.gains).resolve())] if args.gains else []
+    argv += ["--no-compile-cache"] if args.no_compile_cache else []
     cmd = [sys.executable, "-m", "paper_figures", *argv]
     return subprocess.run(cmd, cwd=root, check=False).returncode
 
@@ -328,6 +329,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--resume", action="store_true",
                    help="continue an interrupted run in --out from its checkpoints")
     t.add_argument("--force", action="store_true", help="discard a tuning run in --out")
+    _compile_cache_option(t)
     t.set_defaults(func=_cmd_tune)
 
     f = sub.add_parser("figures", help="reproduce the paper's section V figures")
@@ -336,6 +338,7 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--gains", default=None, help="gains JSON written by `hosmjax tune`")
     f.add_argument("--force", action="store_true",
                    help="overwrite the figures and datasets of an earlier run in --out")
+    _compile_cache_option(f)
     f.set_defaults(func=_cmd_figures)
 
     mc = sub.add_parser("montecarlo", help="run (or resume) a Monte Carlo study from a TOML file")
@@ -362,6 +365,7 @@ def build_parser() -> argparse.ArgumentParser:
                        "(tcp://HOST:PORT; needs hosmjax[cluster] and a shared --out)")  # fmt: skip
     where.add_argument("--cluster", default=None, metavar="local:N", type=_cluster_arg,
                        help="run the chunks on a Dask LocalCluster of N worker processes")
+    _compile_cache_option(mc)
     mc.set_defaults(func=_cmd_montecarlo)
 
     c = sub.add_parser("compare", help="run the same sampled cases through several designs")
@@ -375,6 +379,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--no-plots", action="store_true", help="write the table only")
     c.add_argument("--yes", action="store_true",
                    help="run a comparison over a quarter of the memory")  # fmt: skip
+    _compile_cache_option(c)
     c.set_defaults(func=_cmd_compare)
 
     b = sub.add_parser("bench", help="benchmark suite: throughput, stages, NumPy yardstick")
@@ -402,6 +407,14 @@ def build_parser() -> argparse.ArgumentParser:
     for command in sub.choices.values():  # every help text shows its default
         command.formatter_class = _DefaultsFormatter
     return p
+
+
+def _compile_cache_option(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--no-compile-cache", action="store_true",
+                        help="compile every program afresh (by default a command-line run "
+                        "keeps them in OUT/jax_cache, so that a resumed or repeated "
+                        "run of the same shapes loads them; JAX_COMPILATION_CACHE_DIR, where "
+                        "set, is used instead)")  # fmt: skip
 
 
 def _enable_x64() -> None:
@@ -435,6 +448,9 @@ def main(argv: list[str] | None = None) -> int:
         # the tuning batches are laid out over every core (`run_study`, `shard_cases`)
         hj.split_host_devices()
     _enable_x64()
+    if argv is None and args.command in ("montecarlo", "compare", "tune"):
+        if not args.no_compile_cache:  # a resumed or repeated run loads what this one compiles
+            hj.use_compilation_cache(Path(args.out) / hj.COMPILE_CACHE)
     try:
         return args.func(args)
     except ValueError as exc:

@@ -33,6 +33,7 @@ from pathlib import Path
 import jax
 import xarray as xr
 
+from ._compile import COMPILE_CACHE
 from ._montecarlo import (
     _done_ranges,
     _missing,
@@ -51,7 +52,6 @@ try:
 except ImportError:  # the optional extra is not installed
     distributed = None
 
-COMPILE_CACHE = "jax_cache"
 """The persistent compilation cache's folder in the output directory (the default)."""
 
 

@@ -25,6 +25,9 @@ elsewhere.
 
 from __future__ import annotations
 
+import os
+from pathlib import Path
+
 import jax
 
 COMPILER_OPTIONS: dict[str, bool] = {"xla_cpu_copy_insertion_use_region_analysis": True}
@@ -37,3 +40,27 @@ def backend_compiler_options() -> dict[str, bool]:
     """`COMPILER_OPTIONS` where JAX's default backend is the CPU, else no options (read at
     call time: JAX's backend is not started at import)."""
     return COMPILER_OPTIONS if jax.default_backend() == "cpu" else {}
+
+
+COMPILE_CACHE = "jax_cache"
+"""The name of a command's compilation cache directory inside its output directory
+(`use_compilation_cache`; a Dask cluster's workers share it, `run_study_dask`)."""
+
+
+def use_compilation_cache(directory: str | os.PathLike) -> str:
+    """Keep the programs this process compiles in `directory`: JAX's persistent compilation
+    cache, so that a resumed or repeated run of the same shapes loads its programs instead of
+    compiling them again (XLA's compilation is most of a short study's time). A cache
+    directory already set (``JAX_COMPILATION_CACHE_DIR`` or `jax.config`) is kept. Returns
+    the directory in use.
+
+    This sets JAX's configuration for the whole process; call it before the first
+    compilation. The command line (`hosmjax montecarlo`, `compare` and `tune`) and the
+    figure script do, with ``OUT/jax_cache`` (`COMPILE_CACHE`); the library itself never
+    does."""
+    current = jax.config.jax_compilation_cache_dir
+    if current:
+        return str(current)
+    path = str(Path(directory).resolve())
+    jax.config.update("jax_compilation_cache_dir", path)
+    return path

@@ -45,6 +45,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="gains JSON written by `hosmjax tune` (default: the paper's gains)")
     p.add_argument("--force", action="store_true",
                    help="overwrite the figures and datasets of an earlier run in --out")
+    p.add_argument("--no-compile-cache", action="store_true",
+                   help="compile every program afresh (by default the script keeps them in "
+                   "OUT/jax_cache, so that the next run loads them)")  # fmt: skip
     return p
 
 
@@ -84,6 +87,8 @@ def main(argv: list[str] | None = None) -> int:
     if earlier and not (args.force or args.redraw):
         parser.error(f"{out} holds an earlier run ({', '.join(earlier)}); pass --force to "
                      "overwrite it, --redraw to redraw it, or another --out")  # fmt: skip
+    if argv is None and not args.no_compile_cache:  # a script's process (`make figures`)
+        hj.use_compilation_cache(out / hj.COMPILE_CACHE)
     if args.redraw:
         log(f"reading the saved datasets from {out}")
         missing = [str(data / f"{b}.nc") for b in BATCHES if not (data / f"{b}.nc").is_file()]

@@ -1,5 +1,6 @@
 """`COMPILER_OPTIONS`: accepted by XLA, effective (fewer copies in the compiled loop) and
-without effect on what the loop computes (bitwise equal results)."""
+without effect on what the loop computes (bitwise equal results); and the choice of the
+persistent compilation cache's directory (`use_compilation_cache`)."""
 
 import re
 
@@ -40,3 +41,19 @@ def test_compiler_options_remove_copies_and_keep_results_bitwise():
         assert len(got) == len(expected)
         for a, b in zip(expected, got, strict=True):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_compilation_cache_keeps_a_directory_already_set(tmp_path):
+    """`use_compilation_cache` sets JAX's cache directory only where none is set: the test
+    run's own (conftest.py) is kept, and an unset one becomes the given directory."""
+    before = jax.config.jax_compilation_cache_dir
+    assert before  # the test run's cache
+    assert hj.use_compilation_cache(tmp_path / "mine") == before
+    assert jax.config.jax_compilation_cache_dir == before
+    try:
+        jax.config.update("jax_compilation_cache_dir", None)
+        got = hj.use_compilation_cache(tmp_path / "mine")
+        assert got == str((tmp_path / "mine").resolve())
+        assert jax.config.jax_compilation_cache_dir == got
+    finally:
+        jax.config.update("jax_compilation_cache_dir", before)

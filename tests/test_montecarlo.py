@@ -3,6 +3,7 @@ reproducibility across chunk sizes / device counts / a SIGKILL + resume / two pr
 
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -288,32 +289,53 @@ def write(ds, path):
             os.kill(os.getpid(), signal.SIGKILL)
     return _write(ds, path)
 mc.write_dataset = write
-sys.exit(main(sys.argv[1:]))
+sys.exit(main())  # a command-line process (its arguments from sys.argv)
 """
 
 
 def test_two_devices_other_chunk_size_killed_and_resumed(reference, tmp_path):
+    """A study killed while writing its second chunk resumes to the uninterrupted study, and
+    the resumed process loads the chunk program the killed one compiled (the command's own
+    compilation cache, OUT/jax_cache, instead of the test run's)."""
     _, ref = reference
     (tmp_path / "study.toml").write_text(STUDY)
     out = tmp_path / "run"
     args = ["montecarlo", str(tmp_path / "study.toml"), "--out", str(out), "--chunk-size", "4",
             "--no-progress", "--no-plots"]  # fmt: skip
     env = _env(tmp_path, devices=2)
+    del env["JAX_COMPILATION_CACHE_DIR"]
+    env["JAX_LOG_COMPILES"] = "1"
     p = subprocess.run([sys.executable, "-c", KILLER, *args], env=env, capture_output=True)
     assert p.returncode == -9, p.stderr.decode()[-2000:]
+    times = _xla_compile_times(p.stderr.decode())
+    longest = max(times, key=times.get)  # the chunk program
     assert not (out / "results.nc").exists()
     assert sorted(f.name for f in (out / "chunks").glob("cases_*.nc")) == [
         "cases_00000000_00000004.nc"
     ]
+    cached = sorted(f.name for f in (out / hj.COMPILE_CACHE).iterdir())
+    assert cached  # the chunk program, written when it was compiled
     # without --resume it refuses to touch the partial study
     p = subprocess.run([sys.executable, "-m", "hosmjax", *args], env=env, capture_output=True)
     assert p.returncode == 2 and b"--resume" in p.stderr
-    p = subprocess.run(
-        [sys.executable, "-m", "hosmjax", *args, "--resume"], env=env, capture_output=True
-    )
-    assert p.returncode == 0, p.stderr.decode()[-2000:]
+    p = subprocess.run([sys.executable, "-m", "hosmjax", *args, "--resume"], env=env,
+                       capture_output=True)  # fmt: skip
+    err = p.stderr.decode()
+    assert p.returncode == 0, err[-2000:]
+    # loaded from the cache, not compiled again (and nothing new written to it)
+    hit = "jit_" + longest.removeprefix("jit(").removesuffix(")")
+    assert f"Persistent compilation cache hit for '{hit}'" in err, err[-2000:]
+    assert sorted(f.name for f in (out / hj.COMPILE_CACHE).iterdir()) == cached
     _assert_same_study(read_results(out), ref)
     assert not list((out / "chunks").glob("*.partial"))  # the killed writer's, removed
+
+
+def _xla_compile_times(log: str) -> dict[str, float]:
+    """The longest XLA compilation of each program in a JAX compilation log [s]."""
+    times: dict[str, float] = {}
+    for name, t in re.findall(r"Finished XLA compilation of (\S+) in ([0-9.]+) sec", log):
+        times[name] = max(times.get(name, 0.0), float(t))
+    return times
 
 
 def _assert_same_study(ds, ref):
