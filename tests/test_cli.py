@@ -245,3 +245,25 @@ def test_figures_and_bench_refuse_an_earlier_run_without_force(tmp_path, capfd):
     assert cli_main(["bench", "--quick", "--out", str(tmp_path / "suite.json")]) == 2
     _one_line_error(capfd, "exists", "--force")
     assert (tmp_path / "suite.json").read_text() == "{}"
+
+
+@pytest.mark.parametrize("extra, expected", [([], True), (["--no-compile-cache"], False)])
+def test_a_command_line_process_keeps_its_programs_in_out(monkeypatch, tmp_path, capsys,
+                                                          extra, expected):  # fmt: skip
+    """A command-line process (no `argv`) of `montecarlo`, `compare` or `tune` asks for the
+    compilation cache in OUT/jax_cache before any work, unless --no-compile-cache; a call
+    from Python (`argv` given) changes no setting."""
+    import hosmjax as hj
+
+    asked = []
+    monkeypatch.setattr(hj, "use_compilation_cache", asked.append)
+    monkeypatch.setattr(hj, "split_host_devices", lambda: None)  # JAX has started here
+    out = tmp_path / "run"
+    argv = ["tune", "sweeps/tuning.toml", "--out", str(out), "--steps", "0", *extra]
+    monkeypatch.setattr("sys.argv", ["hosmjax", *argv])
+    assert cli_main() == 2  # --steps 0 is refused, after the cache is set
+    _one_line_error(capsys, "--steps")
+    assert asked == ([out / hj.COMPILE_CACHE] if expected else [])
+    assert cli_main(argv) == 2
+    _one_line_error(capsys, "--steps")
+    assert len(asked) == int(expected)
