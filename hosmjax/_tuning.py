@@ -112,7 +112,7 @@ from ._accumulators import (
     StateEstimationError,
     TrackingError,
 )
-from ._compile import backend_compiler_options
+from ._compile import COMPILE_CACHE, backend_compiler_options
 from ._differentiator import SMOOTHING_MODES
 from ._gains import TUNABLE, TunableGains, save_gains, tune_mask
 from ._montecarlo import (
@@ -1560,13 +1560,20 @@ def prepare_tuning_output(path: str | Path, out: str | Path, resume: bool = Fals
                           force: bool = False, **overrides) -> None:  # fmt: skip
     """Check the output directory of a tuning run before any work: a directory that holds a
     run is refused unless `resume` (which requires the same tuning file, compared by value,
-    and the same overrides, naming the keys that differ) or `force` (which removes it)."""
+    and the same overrides, naming the keys that differ) or `force` (which removes it).
+
+    `force` also removes the command's compilation cache (``OUT/jax_cache``, kept by the
+    command line): its programs serve the resumption of an interrupted run, and a new run
+    whose programs were loaded instead of compiled would give its methods more of their
+    wall-time budgets than the first run had, the gradient (the largest program) most."""
     out = Path(out)
     text = _read_tuning_file(path)
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {str(out)!r} is not a directory")
     record = dict(tuning_file=text, overrides={k: v for k, v in overrides.items() if v is not None})
     existing = _tuning_outputs(out)
+    if force:
+        shutil.rmtree(out / COMPILE_CACHE, ignore_errors=True)
     if existing and force:
         for p in existing:
             shutil.rmtree(p) if p.is_dir() else p.unlink()

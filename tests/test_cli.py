@@ -173,6 +173,8 @@ def test_tune_refuses_an_existing_run_unless_resumed_or_forced(tmp_path, capsys)
     study.write_text(text.replace("budget_s = 300.0", "budget_s = 200.0"))
     with pytest.raises(ValueError, match=r"tuning.budget_s \(300.0 -> 200.0\)"):
         prepare_tuning_output(study, out, resume=True, steps=2)
+    (out / "jax_cache").mkdir()  # the command line's compilation cache: --force clears it
+    (out / "jax_cache" / "entry").write_bytes(b"")
     prepare_tuning_output(study, out, force=True)
     assert sorted(p.name for p in out.iterdir()) == ["run.json"]
 
