@@ -443,14 +443,14 @@ def main(argv: list[str] | None = None) -> int:
     anything else is a bug and shows its traceback."""
     args = build_parser().parse_args(argv)
     name = f"hosmjax {args.command}"
-    if argv is None and args.command in ("montecarlo", "compare", "tune"):
+    process = argv is None and args.command in ("montecarlo", "compare", "tune")
+    if process:
         # a command-line process, before JAX's backend starts: the Monte Carlo chunks and
         # the tuning batches are laid out over every core (`run_study`, `shard_cases`)
         hj.split_host_devices()
     _enable_x64()
-    if argv is None and args.command in ("montecarlo", "compare", "tune"):
-        if not args.no_compile_cache:  # a resumed or repeated run loads what this one compiles
-            hj.use_compilation_cache(Path(args.out) / hj.COMPILE_CACHE)
+    if process and not args.no_compile_cache:  # a resumed or repeated run loads its programs
+        hj.use_compilation_cache(Path(args.out) / hj.COMPILE_CACHE)
     try:
         return args.func(args)
     except ValueError as exc:

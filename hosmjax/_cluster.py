@@ -52,8 +52,6 @@ try:
 except ImportError:  # the optional extra is not installed
     distributed = None
 
-"""The persistent compilation cache's folder in the output directory (the default)."""
-
 
 def _require_dask():
     if distributed is None:
