@@ -256,6 +256,9 @@ _EXPORTS = {
         "DrydenTurbulence",
         "dryden_sample",
     ),
+    "._validation": (
+        "check_output_dir",
+    ),
 }
 _MODULE_OF = {name: module for module, names in _EXPORTS.items() for name in names}
 
@@ -511,6 +514,9 @@ if TYPE_CHECKING:
         DrydenTurbulence,
         dryden_sample,
     )
+    from ._validation import (
+        check_output_dir,
+    )
 
 from ._version import __version__ as __version__  # noqa: E402  (no JAX: it stays light)
 
@@ -599,6 +605,7 @@ __all__ = [
     "blend",
     "build_case",
     "case_metrics",
+    "check_output_dir",
     "clip_rows",
     "cluster_client",
     "compare_report",

@@ -449,9 +449,11 @@ def main(argv: list[str] | None = None) -> int:
         # the tuning batches are laid out over every core (`run_study`, `shard_cases`)
         hj.split_host_devices()
     _enable_x64()
-    if process and not args.no_compile_cache:  # a resumed or repeated run loads its programs
-        hj.use_compilation_cache(Path(args.out) / hj.COMPILE_CACHE)
     try:
+        if args.command in ("montecarlo", "compare", "tune"):  # before any work
+            hj.check_output_dir(args.out)
+        if process and not args.no_compile_cache:  # a resumed or repeated run loads its
+            hj.use_compilation_cache(Path(args.out) / hj.COMPILE_CACHE)  # programs
         return args.func(args)
     except ValueError as exc:
         print(f"{name}: error: {exc}", file=sys.stderr)

@@ -35,6 +35,7 @@ from ._plots import new_figure, save_figure
 from ._scenarios import DERIVATIVE_SOURCES
 from ._study import BY_NAME, Study, parse_study
 from ._tuning import _dump_toml
+from ._validation import check_output_dir
 
 COMPARED = (
     ("tracking_rms_position", "tracking RMS, position", "m"),
@@ -106,7 +107,7 @@ def run_compare(
     ``OUT/DESIGN`` (`run_study` with its resume and overwrite rules) and return the datasets
     by design."""
     designs = compare if isinstance(compare, dict) else load_compare(compare)
-    out = Path(out)
+    out = check_output_dir(out, "out")
     out.mkdir(parents=True, exist_ok=True)
     results = {}
     for name, study in designs.items():

@@ -116,6 +116,7 @@ from ._study import (
     static_value,
 )
 from ._turbulence import DrydenTurbulence
+from ._validation import check_output_dir
 from ._version import __version__
 
 CHUNK_RE = re.compile(r"cases_(\d{8})_(\d{8})\.nc$")
@@ -630,6 +631,7 @@ def prepare_output(
 
     `gains` is the gains record of the run (None: the study's own); an existing study must
     have been started with the same gains (``OUT/gains.json``), else ValueError."""
+    out = check_output_dir(out, "out")
     cfg = out / "study.toml"
     results = out / "results.nc"
     if force:

@@ -136,7 +136,7 @@ from ._simulation import (
 )
 from ._status import Status
 from ._study import parse_study
-from ._validation import check_choice, check_range
+from ._validation import check_choice, check_output_dir, check_range
 
 AGGREGATES = ("mean", "cvar", "smoothmax")
 GRADIENT_MODES = ("reverse", "forward")
@@ -1566,10 +1566,8 @@ def prepare_tuning_output(path: str | Path, out: str | Path, resume: bool = Fals
     command line): its programs serve the resumption of an interrupted run, and a new run
     whose programs were loaded instead of compiled would give its methods more of their
     wall-time budgets than the first run had, the gradient (the largest program) most."""
-    out = Path(out)
+    out = check_output_dir(out, "--out")
     text = _read_tuning_file(path)
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {str(out)!r} is not a directory")
     record = dict(tuning_file=text, overrides={k: v for k, v in overrides.items() if v is not None})
     existing = _tuning_outputs(out)
     if force:

@@ -6,6 +6,9 @@ the checks are skipped (per-case status codes take over inside the loop).
 
 from __future__ import annotations
 
+import os
+from pathlib import Path
+
 import jax
 import numpy as np
 
@@ -17,6 +20,26 @@ def require_x64() -> None:
             "hosmjax computes in float64: run jax.config.update(\"jax_enable_x64\", True) (or "
             "set JAX_ENABLE_X64=1) before creating arrays"
         )
+
+
+def check_output_dir(path: str | os.PathLike, name: str = "--out") -> Path:
+    """Refuse, before any work, an output directory that cannot be made or written: `path`
+    exists and is not a directory, or its nearest existing ancestor (where a missing `path`
+    would be created) is not a writable directory. Returns `path` as a `Path`; `name` names
+    it in the message."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise ValueError(f"{name} {str(path)!r} exists and is not a directory")
+    existing = path
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if not existing.is_dir():
+        raise ValueError(f"{name} {str(path)!r} cannot be made: {str(existing)!r} is not a "
+                         "directory")  # fmt: skip
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise ValueError(f"{name} {str(path)!r}: the directory {str(existing)!r} is not "
+                         "writable")  # fmt: skip
+    return path
 
 
 def is_concrete(value) -> bool:

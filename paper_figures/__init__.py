@@ -81,7 +81,10 @@ def main(argv: list[str] | None = None) -> int:
     from ._draw import DRAW, figure_dataset
     from ._simulate import BATCHES, FULL, QUICK, batch_gains, simulate_all
 
-    out = Path(args.out)
+    try:
+        out = hj.check_output_dir(args.out)
+    except ValueError as exc:
+        parser.error(str(exc))
     data = out / "data"
     earlier = [p.name for p in (out / "claims.md", data) if p.exists()]
     if earlier and not (args.force or args.redraw):

@@ -52,6 +52,18 @@ def test_simulate_checks_the_output_before_simulating(tmp_path, capsys, no_simul
     _one_line_error(capsys, "--plot", "d.png", "--force")
 
 
+def test_output_directory_that_is_a_file_is_one_line_before_any_work(tmp_path, capsys):
+    """`montecarlo`, `compare` and `tune` refuse an --out that is a file (or lies under one)
+    before they read their study or start JAX's backend, and leave the file as it was."""
+    (tmp_path / "file").write_text("keep me")
+    for command in ("montecarlo", "compare", "tune"):
+        # the study file is not read: the output is checked first
+        for out in (tmp_path / "file", tmp_path / "file" / "sub"):
+            assert cli_main([command, str(tmp_path / "none.toml"), "--out", str(out)]) == 2
+            _one_line_error(capsys, f"hosmjax {command}: error: --out", "is not a directory")
+    assert (tmp_path / "file").read_text() == "keep me"
+
+
 @pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only directories")
 def test_simulate_refuses_a_read_only_directory(tmp_path, capsys, no_simulation):
     ro = tmp_path / "ro"

@@ -55,6 +55,22 @@ def test_full_figures_write_nothing_outside_out(tmp_path, monkeypatch):
     assert (tmp_path / "claims.md").is_file()
 
 
+def test_an_output_that_is_a_file_is_refused_before_simulating(tmp_path, capsys, monkeypatch):
+    import paper_figures._simulate as sim
+
+    def boom(*a, **k):
+        raise AssertionError("simulated before the output was checked")
+
+    monkeypatch.setattr(sim, "simulate_all", boom)
+    (tmp_path / "file").write_text("keep me")
+    for out in (tmp_path / "file", tmp_path / "file" / "sub"):
+        with pytest.raises(SystemExit) as exc:
+            paper_figures.main(["--out", str(out), "--quick"])
+        assert exc.value.code == 2
+        assert "is not a directory" in capsys.readouterr().err
+    assert (tmp_path / "file").read_text() == "keep me"
+
+
 def test_writes_every_file(quick_out):
     for n in FIGURES:
         for ext in ("png", "pdf", "nc"):
