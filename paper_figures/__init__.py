@@ -81,8 +81,10 @@ def main(argv: list[str] | None = None) -> int:
     from ._draw import DRAW, figure_dataset
     from ._simulate import BATCHES, FULL, QUICK, batch_gains, simulate_all
 
-    try:
+    try:  # before any work: the output directory and the gains file
         out = hj.check_output_dir(args.out)
+        if args.gains:
+            hj.load_gains(args.gains)
     except ValueError as exc:
         parser.error(str(exc))
     data = out / "data"

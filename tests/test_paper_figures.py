@@ -55,7 +55,7 @@ def test_full_figures_write_nothing_outside_out(tmp_path, monkeypatch):
     assert (tmp_path / "claims.md").is_file()
 
 
-def test_an_output_that_is_a_file_is_refused_before_simulating(tmp_path, capsys, monkeypatch):
+def test_a_bad_output_or_gains_file_is_refused_before_simulating(tmp_path, capsys, monkeypatch):
     import paper_figures._simulate as sim
 
     def boom(*a, **k):
@@ -69,6 +69,13 @@ def test_an_output_that_is_a_file_is_refused_before_simulating(tmp_path, capsys,
         assert exc.value.code == 2
         assert "is not a directory" in capsys.readouterr().err
     assert (tmp_path / "file").read_text() == "keep me"
+    (tmp_path / "bad.json").write_text('{"gamma": [1, 2')
+    for gains, needle in ((tmp_path / "none.json", "cannot read"), (tmp_path / "bad.json", "JSON")):
+        with pytest.raises(SystemExit) as exc:
+            paper_figures.main(["--out", str(tmp_path / "o"), "--quick", "--gains", str(gains)])
+        assert exc.value.code == 2
+        assert needle in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
 
 
 def test_writes_every_file(quick_out):
