@@ -25,13 +25,7 @@ def _check_output_file(path: Path, option: str, suffix: str, force: bool) -> Non
         raise ValueError(f"{option} must name a {suffix} file; got {str(path)!r}")
     if path.is_dir():
         raise ValueError(f"{option} {str(path)!r} is a directory; give a {suffix} file name")
-    parent = path.parent  # created if missing: the nearest existing one must be writable
-    while not parent.exists() and parent != parent.parent:
-        parent = parent.parent
-    if not parent.is_dir():
-        raise ValueError(f"{option}: {str(parent)!r} is not a directory")
-    if not os.access(parent, os.W_OK):
-        raise ValueError(f"{option}: the directory {str(parent)!r} is not writable")
+    hj.check_output_dir(path.parent, option)  # created if missing, in a writable directory
     if path.exists() and not force:
         raise ValueError(f"{option} {str(path)!r} exists; pass --force to overwrite it")
 
@@ -443,14 +437,15 @@ def main(argv: list[str] | None = None) -> int:
     anything else is a bug and shows its traceback."""
     args = build_parser().parse_args(argv)
     name = f"hosmjax {args.command}"
-    process = argv is None and args.command in ("montecarlo", "compare", "tune")
+    writes_dir = args.command in ("montecarlo", "compare", "tune")  # an --out directory
+    process = argv is None and writes_dir
     if process:
         # a command-line process, before JAX's backend starts: the Monte Carlo chunks and
         # the tuning batches are laid out over every core (`run_study`, `shard_cases`)
         hj.split_host_devices()
     _enable_x64()
     try:
-        if args.command in ("montecarlo", "compare", "tune"):  # before any work
+        if writes_dir:  # before any work
             hj.check_output_dir(args.out)
         if process and not args.no_compile_cache:  # a resumed or repeated run loads its
             hj.use_compilation_cache(Path(args.out) / hj.COMPILE_CACHE)  # programs
