@@ -36,7 +36,7 @@ README_DPI = 120
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m paper_figures", description=__doc__.split("\n")[0])
     p.add_argument("--out", default="paper_figures/out", help="output folder")
-    p.add_argument("--quick", action="store_true", help="short horizon, coarse log (CI)")
+    p.add_argument("--quick", action="store_true", help="3 s horizon, every step logged (CI)")
     p.add_argument("--redraw", action="store_true",
                    help="redraw the figures and the claims from the datasets in --out")  # fmt: skip
     p.add_argument("--readme-copies", action="store_true",

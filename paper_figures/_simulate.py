@@ -60,10 +60,12 @@ class Settings:
 
 
 FULL = Settings()
-QUICK = Settings(duration=3.0, log_every=20, fullrate_duration=3.0, quick=True)
-"""The quick settings: 3 s for every batch, so that the HOSM loop's full-rate, disturbance and
-estimation batches (every step logged, the same cases up to the first switch or the
-horizon) are one simulation (`_run_batches`)."""
+QUICK = Settings(duration=3.0, log_every=1, fullrate_duration=3.0, quick=True)
+"""The quick settings: 3 s for every batch and every step logged, so that all the HOSM loop's
+batches (the main one, the full-rate, disturbance and estimation batches: the same cases up
+to the first switch or the horizon) are one simulation of the main batch's cases
+(`_run_batches`); the main batch is then sampled at every step, not every `log_every`
+steps as in the full run."""
 
 MAIN_CASES = (
     # (dataset name, scenario, reading, noisy)
@@ -128,9 +130,8 @@ def _dataset(loop, cases, config, stacked, result, label, extra_attrs, variables
 def _run_batches(specs, extra_attrs, log) -> dict:
     """The datasets of `specs` (``(label, loop, cases, config, variables)`` each). Batches of
     one loop and one configuration are one simulation of all their cases, each batch taking
-    its own rows: with the quick settings the HOSM loop's full-rate, disturbance and
-    estimation batches (3 s each, every step logged); with the full settings every batch
-    has a configuration of its own."""
+    its own rows: with the quick settings every batch of the HOSM loop (3 s each, every step
+    logged); with the full settings every batch has a configuration of its own."""
     groups: dict = {}
     for _, loop, cases, config, _ in specs:
         group = groups.setdefault((id(loop), config), [])
