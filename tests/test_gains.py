@@ -144,8 +144,10 @@ def test_loop_gains_build_the_same_loop_as_apply():
     rng = np.random.default_rng(3)
     base = hj.paper_loop()
     case = hj.paper_case("b")
-    cfg = hj.SimulationConfig(dt=1e-3, duration=0.2, log_every=10)
-    run = jax.jit(hj.simulate, static_argnums=2)  # one program for loops of one structure
+    # one program for loops of one structure; with the shared gains it is the program of
+    # the single-case runs in tests/test_simulation.py (same configuration and case structure)
+    cfg = hj.SimulationConfig(dt=1e-3, duration=0.2, log_every=20)
+    run = jax.jit(hj.simulate, static_argnums=2)
     for g in (hj.TunableGains.paper(), hj.TunableGains.paper().per_axis()):
         flat, unravel = jax.flatten_util.ravel_pytree(g)
         g = unravel(flat + jnp.asarray(rng.normal(scale=0.2, size=flat.shape)))

@@ -90,6 +90,10 @@ def _perturbed_cases(n, seed=0, noise_std=None):
 
 
 _CFG = hj.SimulationConfig(dt=1e-3, duration=0.2, log_every=20)
+_simulate_one = jax.jit(hj.simulate, static_argnums=2)
+"""One compiled program for this file's single-case runs of `_CFG` (a paper loop, a paper case:
+one structure; `tests/test_gains.py` runs the same program, which the run's compilation cache
+then serves)."""
 
 
 @pytest.fixture(scope="module")
@@ -122,10 +126,9 @@ def test_batch_of_1024_with_one_singular_case(batch_1024):
 def test_vmap_matches_one_case_at_a_time(batch_1024):
     loop = hj.paper_loop()
     cases, batch = batch_1024
-    single = jax.jit(hj.simulate, static_argnums=2)
     for i in (0, 511, 1023):
         case_i = jax.tree_util.tree_map(lambda a, i=i: a[i], cases)
-        one = single(loop, case_i, _CFG)
+        one = _simulate_one(loop, case_i, _CFG)
         np.testing.assert_allclose(
             batch.trajectory.state[i], one.trajectory.state, rtol=1e-12, atol=1e-12
         )
@@ -363,11 +366,10 @@ def test_trajectory_nbytes_is_the_logged_trajectory():
     """The size estimate behind `hosmjax simulate`'s memory guard, from shapes alone, equals
     the bytes of the trajectory a run returns."""
     loop, case = hj.paper_loop(), hj.paper_case("b")
-    cfg = hj.SimulationConfig(dt=1e-2, duration=0.5, log_every=5)
-    res = eqx.filter_jit(hj.simulate)(loop, case, cfg)
+    res = _simulate_one(loop, case, _CFG)  # the vmap test's program
     got = sum(a.nbytes for a in jax.tree_util.tree_leaves(res.trajectory))
-    assert hj.trajectory_nbytes(loop, case, cfg) == got
-    longer = hj.SimulationConfig(dt=1e-2, duration=1.0, log_every=5)
+    assert hj.trajectory_nbytes(loop, case, _CFG) == got
+    longer = hj.SimulationConfig(dt=_CFG.dt, duration=2 * _CFG.duration, log_every=_CFG.log_every)
     assert hj.trajectory_nbytes(loop, case, longer) == 2 * got
 
 
