@@ -89,11 +89,22 @@ def tuned_run(tmp_path_factory, study):
 
 def interrupt_when(cmd, env, ready, timeout=600.0):
     """Run `cmd`, send it SIGINT (Ctrl-C) once `ready()` holds, and return its exit code and
-    standard error."""
+    standard error.
+
+    A test run started where Ctrl-C is ignored (a background job of a shell without job
+    control, `nohup`) ignores SIGINT itself, and a command it starts would inherit that and
+    run to its end. So while the command starts, this process catches SIGINT (Python's own
+    handler): the command then begins with SIGINT at its default, as from a terminal."""
     import signal
     import time
 
-    p = subprocess.Popen(cmd, env=env, stderr=subprocess.PIPE)
+    before = signal.getsignal(signal.SIGINT)
+    if before is signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        p = subprocess.Popen(cmd, env=env, stderr=subprocess.PIPE)
+    finally:
+        signal.signal(signal.SIGINT, before)
     deadline = time.time() + timeout
     while p.poll() is None and time.time() < deadline and not ready():
         time.sleep(0.02)
