@@ -159,7 +159,8 @@ def relative_degree(
 def decoupling_terms(
     lie: LieDerivatives, degrees: tuple[int, ...]
 ) -> tuple[Float[Array, " p"], Float[Array, "p m"]]:
-    r"""Select $b_i = L_f^{r_i} h_i$ and $\Delta_{ij} = L_{g_j} L_f^{r_i - 1} h_i$ (eq. (10)-(11)).
+    r"""Select $b_i = L_f^{r_i} h_i$ and $\Delta_{ij} = L_{g_j} L_f^{r_i - 1} h_i$ (eqs. (9)-(10);
+    `docs/model.md`, "Relative degree and decoupling").
 
     The degrees are static, so the selection is by slices (not a gather) and XLA drops the
     entries of `lie` that are not selected when they are computed separately (as the blocks

@@ -41,7 +41,9 @@ def write_figures_md(rows: list[dict], path: Path, gains: dict | None = None) ->
         "## The paper's figures (section V)",
         "",
         *([gains_note(gains), ""] if gains is not None else []),
-        "Reproduced with `make figures` (`python -m paper_figures --out paper_figures/out`): "
+        "Reproduced with `make figures` (`python -m paper_figures --out paper_figures/out "
+        "--readme-copies --force`; without `--readme-copies`, and in `hosmjax figures`, "
+        "nothing is written outside `--out`): "
         "the simulations run as six vmapped batches (the HOSM loop on scenarios (a), (b), (c) "
         "in the literal reading, (b), (c) in the delayed reading and (a), (b), (c) with "
         "measurement noise; logged at every step for the chattering measure, the HOSM "
