@@ -18,16 +18,15 @@ figures: $(STAMP)
 
 # The suite runs in TEST_WORKERS processes (pytest-xdist), one test file per process at a
 # time, so that a file's module fixtures and compiled programs are made once: compilation,
-# most of the suite's time, is single-threaded. Two of the slow tests interrupt a command
-# with SIGINT; started from a pytest-xdist worker, that command ran to its end instead (the
-# cause is not found), so `test-all` runs the slow tests in one process after the rest.
+# most of the suite's time, is single-threaded. `test-all` runs the slow tests the same way
+# after the rest.
 TEST_WORKERS ?= 2
 
 test: $(STAMP)
 	$(PY) -m pytest -q -m "not slow" -n $(TEST_WORKERS) --dist loadfile
 
 test-all: test
-	$(PY) -m pytest -q -m slow
+	$(PY) -m pytest -q -m slow -n $(TEST_WORKERS) --dist loadfile
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check hosmjax tests experiments paper_figures
