@@ -11,13 +11,18 @@ import numpy as np
 SWITCH_TIMES = (10.0, 20.0, 40.0)
 ALPHA = 1.1  # observer bound a4 = a6 of the paper's gains (tuned gains: their alpha_4)
 # Estimation-error tolerances per (output, order): about 5-10x the explicit-Euler floor at
-# dt = 1e-3 (a lag of ~dt/2 times the next derivative: ~1e-4 for orders 1-2, ~2e-3 for the
-# third derivative, ~1.4e-3 for the yaw rate).
+# dt = 1e-3 (the j-th estimate runs ahead by ~j dt/2 times the next derivative: ~1e-4 for
+# orders 1-2, ~2e-3 for the third derivative, ~1.4e-3 for the yaw rate).
 EST_TOL = {0: 1e-5, 1: 1e-3, 2: 1e-3, 3: 1e-2}
 PSI_TOL = {0: 1e-5, 1: 1e-2}
 TRACK_TOL = 1e-3  # m and rad
 REL_TOL = 0.25  # relative RMS error for "follows"
 RIPPLE_FACTOR = 2.0  # a channel is "active" if its RMS exceeds 2x the (a) ripple of the estimate
+FORCE_SWITCHES = ("b",)  # scenarios whose switches are in forces ((c) switches moments)
+# A force's switch puts an impulse into xi (docs/model.md, "Switch-on readings": A jumps in the
+# literal reading, A' in both), which the pointwise ground truth xi_d does not contain.
+IMPULSE_NOTE = ("; xi_d is pointwise, without the impulse each force switch puts into xi "
+                "(A jumps in the literal reading, A' in both)")
 
 
 def _settle_time(t, err, tol, t_end):
@@ -140,7 +145,9 @@ def compute_claims(datasets: dict) -> list[dict]:
                 "per channel "
                 f"(xi_d: lumped ground truth y^(r) - v); active channels (RMS(xi_d) > "
                 f"{RIPPLE_FACTOR:g}x the estimate's ripple in (a), "
-                f"{_fmt(float(ripple.max()), '.2g')}): {', '.join(act) or 'none'}",
+                f"{_fmt(float(ripple.max()), '.2g')}): {', '.join(act) or 'none'}"
+                + (IMPULSE_NOTE + ", so the error includes the observer's re-convergence after "
+                   "each switch" if case[0] in FORCE_SWITCHES else ""),
                 number=", ".join(f"{k} {_fmt(v, '.2f')}" for k, v in vals.items()),
                 values={**vals, "active": act},
                 rule=f"holds if every active channel < {REL_TOL:g}, partly if some, "
@@ -164,10 +171,14 @@ def compute_claims(datasets: dict) -> list[dict]:
             dict(
                 claim="estimated disturbances follow the computed ones (premise |xi| < alpha)",
                 test=f"{case}: fraction of the 5 s after each switch with max_k |xi_d,k| > "
-                f"alpha = {alpha:g}",
+                f"alpha = {alpha:g}"
+                + (IMPULSE_NOTE + ": the premise fails at each switch instant in both "
+                   "readings, and the fraction is the time outside after it"
+                   if case[0] in FORCE_SWITCHES else ""),
                 number=", ".join(f"{k}: {v:.3f}" for k, v in fr.items()),
                 values=fr,
-                rule="holds if 0 everywhere, partly if < 0.5, otherwise does not hold",
+                rule="on the pointwise xi_d: holds if 0 everywhere, partly if < 0.5, otherwise "
+                "does not hold",
                 verdict="holds"
                 if worst == 0
                 else ("holds partly" if worst < 0.5 else "does not hold"),
