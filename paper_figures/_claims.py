@@ -74,7 +74,8 @@ def compute_claims(datasets: dict) -> list[dict]:
     e_cases = list(est.case.values)
     for case in ("a-literal", "a-literal-noisy"):
         ci = e_cases.index(case)
-        settle, n_ok, n = {}, 0, 0
+        settle, n_ok, n, floor = {}, 0, 0, []
+        late = (t_est >= t_tr) & (t_est <= t_first)
         for oi, o in enumerate(m.output.values):
             tols = PSI_TOL if o == "psi" else EST_TOL
             for k, tol in tols.items():
@@ -82,13 +83,19 @@ def compute_claims(datasets: dict) -> list[dict]:
                 settle[f"{o}^({k})"] = ts
                 n += 1
                 n_ok += ts < t_tr
+                if late.any() and np.sqrt(np.mean(err[ci, late, k, oi] ** 2)) > tol:
+                    floor.append(f"{o}^({k})")
         worst = max(settle.values())
+        # with measurement noise some errors' RMS after the transient lies above the
+        # noise-free tolerance: those never settle, whatever the observer does
+        floor_note = (f"; RMS error over [{t_tr:g}, {t_first:g}] s above the tolerance (the "
+                      f"noise floor): {', '.join(floor)}" if floor else "")
         rows.append(
             dict(
                 claim="estimation errors vanish in finite time",
                 test=f"{case}: time each estimated derivative enters and stays within its "
                 f"tolerance up to {t_first:g} s, at every step (tol {EST_TOL} for x0, y0, z0; "
-                f"{PSI_TOL} for psi, ~5-10x the Euler floor)",
+                f"{PSI_TOL} for psi, ~5-10x the Euler floor){floor_note}",
                 number=f"latest settling {_fmt(worst)} s; {n_ok}/{n} settle before {t_tr:g} s",
                 values=settle,
                 rule=f"holds if all {n} settle before {t_tr:g} s, partly if some do, "
