@@ -279,7 +279,8 @@ def _fig_forces(ds, name):
             ax = axes[i, j]
             f = ds.rotor_forces.sel(case=case, rotor=r).values
             f_lo, f_hi = _extremes(ds, "rotor_forces", case=case, rotor=r)
-            _envelope(ax, t, f, f"C{i}", f_lo, f_hi, label="bin mean (band: min-max, every step)")
+            _envelope(ax, t, f, f"C{i}", f_lo, f_hi,
+                      label="logged-sample mean (band: min-max, every step)")
             if j == len(ds.case.values) - 1:  # rows share y: one range over every column
                 late = t >= clip
                 all_lo, all_hi = _extremes(ds, "rotor_forces", rotor=r)
@@ -327,7 +328,7 @@ def _fig_dist(ds, name):
             est_lo, est_hi = _extremes(ds, "disturbance_estimate", case=case, output=o)
             tru = ds.lumped_disturbance.sel(case=case, output=o).values
             _envelope(ax, t, est, "C0", est_lo, est_hi,
-                      label=r"estimate $z_f$ (band: min-max, every step)")  # fmt: skip
+                      label=r"estimate $z_f$, logged samples (band: min-max, every step)")
             ax.plot(t[s], tru[s], "k", lw=0.8, label=r"lumped $\xi_d = y^{(r)} - v$")
             # scale to the signal after the initial transient (the first seconds reach +-4)
             late = t >= clip
