@@ -193,14 +193,17 @@ def compute_claims(datasets: dict) -> list[dict]:
         )
 
     # 4. more sensitive to moments than to forces -----------------------------------------
-    F = m.rotor_forces.transpose("case", "time", "rotor").values
-    ia = cases.index("a-literal")
-    after = t >= (SWITCH_TIMES[0] if T > SWITCH_TIMES[0] else t_tr)
+    # from every sampling step (the ``disturbance_fullrate`` batch): the rotor forces chatter
+    # at about 250 Hz, and their peak excursion falls between the main batch's samples
+    F = full.rotor_forces.transpose("case", "time", "rotor").values
+    te_full = full.tracking_error.transpose("case", "time", "output").values
+    ia = d_cases.index("a-literal")
+    after = t_full >= (SWITCH_TIMES[0] if T > SWITCH_TIMES[0] else t_tr)
     n_ok, n, vals = 0, 0, {}
     for reading in ("literal", "delayed"):
-        ib, ic = cases.index(f"b-{reading}"), cases.index(f"c-{reading}")
-        eb = float(np.abs(te[ib, after, :3] - te[ia, after, :3]).max())
-        ec = float(np.abs(te[ic, after, :3] - te[ia, after, :3]).max())
+        ib, ic = d_cases.index(f"b-{reading}"), d_cases.index(f"c-{reading}")
+        eb = float(np.abs(te_full[ib, after, :3] - te_full[ia, after, :3]).max())
+        ec = float(np.abs(te_full[ic, after, :3] - te_full[ia, after, :3]).max())
         fb = float(np.abs(F[ib, after] - F[ia, after]).max())
         fc = float(np.abs(F[ic, after] - F[ia, after]).max())
         vals[reading] = {"e_b": eb, "e_c": ec, "F_b": fb, "F_c": fc}
@@ -210,7 +213,8 @@ def compute_claims(datasets: dict) -> list[dict]:
         dict(
             claim="the loop is more sensitive to moment than to force disturbances",
             test="disturbance-induced peak position error max|e_s - e_a| [m] and rotor-force "
-            "excursion max|F_s - F_a| [N] after 10 s, (b) vs (c) at the paper's amplitudes "
+            "excursion max|F_s - F_a| [N] after 10 s at every step, (b) vs (c) at the paper's "
+            "amplitudes "
             "(2 N forces; 0.09, 0.01, 0.2 N m moments, i.e. 0.9, 0.1 and 4 N of equivalent "
             "rotor-force difference at d = 0.1 m, C = 0.05 m)",
             number="; ".join(

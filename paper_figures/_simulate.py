@@ -13,10 +13,12 @@
    still subtract the HOSM observer's filtered injections).
 5. ``disturbance_fullrate``: the HOSM loop on (a) and on (b), (c) in both readings over the
    whole horizon, logged at every sampling step and kept only for the disturbance estimate
-   and its ground truth: the claim that the estimate follows the disturbance is an RMS over
-   time, which the main batch's samples every 10 steps get wrong where the estimate's
-   chattering (about 250 Hz) locks its phase to the logging (the yaw channel of (c): 0.26
-   from the logged samples against 0.21 from every step, across the claim's 0.25).
+   and its ground truth, the tracking error and the rotor forces: the claim that the
+   estimate follows the disturbance is an RMS over time, which the main batch's samples
+   every 10 steps get wrong where the estimate's chattering (about 250 Hz) locks its phase
+   to the logging (the yaw channel of (c): 0.26 from the logged samples against 0.21 from
+   every step, across the claim's 0.25), and the sensitivity claim's peak rotor-force
+   excursion falls between those samples (2-10 % low from them).
 6. ``estimation_fullrate``: the HOSM loop on (a), noise-free and noisy, up to the first
    switch (10 s), logged at every sampling step and kept only for the estimates and their
    ground truth: the settling times of the estimation-error claim. From the samples every
@@ -87,7 +89,8 @@ FULLRATE_CASES = (
     ("a-literal-noisy", "a", "literal", True),
 )
 DISTURBANCE_CASES = tuple(c for c in MAIN_CASES if not c[3])
-DISTURBANCE_VARIABLES = ("disturbance_estimate", "lumped_disturbance", "final_status", "fail_time")
+DISTURBANCE_VARIABLES = ("disturbance_estimate", "lumped_disturbance", "tracking_error",
+                         "rotor_forces", "final_status", "fail_time")
 ESTIMATION_VARIABLES = ("estimate", "true_derivative", "final_status", "fail_time")
 
 
