@@ -149,7 +149,7 @@ def fig03(ds):
         ax = fig.add_subplot(gs[i // 2, i % 2])
         ax.plot(t[s], ref.sel(output=o).values[s], "k", label="reference")
         ax.plot(t[s], c.true_state.sel(state=o).values[s], "C1--", label="(a) response")
-        ax.set_ylabel(f"{OUT_LAB[o]}$_d$ [{OUT_UNIT[o]}]")
+        ax.set_ylabel(f"{OUT_LAB[o]}, {OUT_LAB[o]}$_d$ [{OUT_UNIT[o]}]")  # response and reference
         ax.set_xlabel("time [s]")
         if i == 0:
             ax.legend(loc="lower left")
