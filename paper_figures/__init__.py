@@ -79,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from ._claims import claims_markdown, compute_claims
     from ._draw import DRAW, figure_dataset
-    from ._simulate import BATCHES, FULL, QUICK, batch_gains, simulate_all
+    from ._simulate import BATCH_VARIABLES, BATCHES, FULL, QUICK, batch_gains, simulate_all
 
     try:  # before any work: the output directory and the gains file
         out = hj.check_output_dir(args.out)
@@ -103,6 +103,14 @@ def main(argv: list[str] | None = None) -> int:
                 "(written by an older version, or never): simulate again without --redraw"
             )
         batches = {b: hj.read_dataset(data / f"{b}.nc") for b in BATCHES}
+        lacking = [f"{b}.nc: {v}" for b, names in BATCH_VARIABLES.items() for v in names
+                   if v not in batches[b]]  # fmt: skip
+        if lacking:
+            parser.error(
+                f"--redraw needs every variable the claims read; {data} lacks "
+                f"{', '.join(lacking)} (written by an older version): simulate again without "
+                "--redraw"
+            )
         fig_data = {n: hj.read_dataset(out / f"{n}.nc") for n in FIGURES}
         quick = bool(batches["main"].attrs.get("quick", 0))
     else:

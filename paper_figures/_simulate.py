@@ -92,6 +92,9 @@ DISTURBANCE_CASES = tuple(c for c in MAIN_CASES if not c[3])
 DISTURBANCE_VARIABLES = ("disturbance_estimate", "lumped_disturbance", "tracking_error",
                          "rotor_forces", "final_status", "fail_time")
 ESTIMATION_VARIABLES = ("estimate", "true_derivative", "final_status", "fail_time")
+BATCH_VARIABLES = {"disturbance_fullrate": DISTURBANCE_VARIABLES,
+                   "estimation_fullrate": ESTIMATION_VARIABLES}
+"""The variables kept by the batches that keep only some (the others keep every one)."""
 
 
 def _simulate(loop, cases, config):
@@ -211,7 +214,9 @@ def simulate_all(settings: Settings, log=print, *, gains=None) -> dict:
         ("hosm_fullrate", hosm, FULLRATE_CASES, full_cfg, None),
         ("hosm_nocomp_fullrate", nocomp, FULLRATE_CASES, full_cfg, None),
         ("fd_fullrate", fd, FULLRATE_CASES, full_cfg, None),
-        ("disturbance_fullrate", hosm, DISTURBANCE_CASES, dist_cfg, DISTURBANCE_VARIABLES),
-        ("estimation_fullrate", hosm, FULLRATE_CASES, est_cfg, ESTIMATION_VARIABLES),
+        ("disturbance_fullrate", hosm, DISTURBANCE_CASES, dist_cfg,
+         BATCH_VARIABLES["disturbance_fullrate"]),
+        ("estimation_fullrate", hosm, FULLRATE_CASES, est_cfg,
+         BATCH_VARIABLES["estimation_fullrate"]),
     ]
     return _run_batches(specs, extra, log)

@@ -122,6 +122,21 @@ def test_redraw_from_saved_datasets(quick_out):
     assert (quick_out / "claims.md").read_text() == before
 
 
+def test_redraw_refuses_datasets_lacking_a_variable(quick_out, tmp_path, capsys):
+    """Datasets of an older version, whose full-rate disturbance batch lacks a variable the
+    claims read: `--redraw` refuses them in one line naming the file and the variable."""
+    import shutil
+
+    shutil.copytree(quick_out / "data", tmp_path / "data")
+    path = tmp_path / "data" / "disturbance_fullrate.nc"
+    hj.write_dataset(hj.read_dataset(path).drop_vars("rotor_forces"), path)
+    with pytest.raises(SystemExit) as exc:
+        paper_figures.main(["--out", str(tmp_path), "--redraw"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "disturbance_fullrate.nc: rotor_forces" in err and "Traceback" not in err
+
+
 @pytest.mark.slow  # a second reproduction (quick), with tuned gains; the Monte Carlo study
 # with a gains file is a default test
 def test_quick_figures_with_tuned_gains(tmp_path):
