@@ -210,20 +210,23 @@ def plot_comparison(rows: list[dict], grid: str):
         for ax, (m, _, _) in zip(axes[1:], COMPARED, strict=True):
             p50 = [rs[v][m][0] for v in labels]
             p95 = [rs[v][m][1] for v in labels]
-            ax.plot(x, p50, "o-", color=color, label=f"{design} p50")
-            ax.plot(x, p95, "s--", color=color, alpha=0.7, label=f"{design} p95")
+            ax.plot(x, p50, "o-", color=color)
+            ax.plot(x, p95, "s--", color=color, alpha=0.7)
     axes[0].set_ylabel("failure rate")
     axes[0].set_ylim(-0.03, 1.03)
     for ax, (_, label, unit) in zip(axes[1:], COMPARED, strict=True):
-        ax.set_ylabel(f"{label} [{unit}]")
+        # one line per part: a label longer than the panel runs off the figure
+        ax.set_ylabel(f"{label} [{unit}]".replace(", ", ",\n"))
         ax.set_yscale("log")
     unit = BY_NAME[grid].units if grid in BY_NAME else ""
     for ax in axes:
         ax.set_xticks(x, labels, rotation=30, ha="right", fontsize=7)
-        ax.set_xlabel(f"{grid} [{unit}]" if unit else grid)
         ax.grid(alpha=0.3)
+    fig.supxlabel(f"{grid} [{unit}]" if unit else grid)  # the panels share it
+    # one legend, in the failure panel: the designs' colours and the two line styles
+    axes[0].plot([], [], "o-", color="k", label="p50 (other panels)")
+    axes[0].plot([], [], "s--", color="k", alpha=0.7, label="p95 (other panels)")
     axes[0].legend(fontsize=7)
-    axes[1].legend(fontsize=6)
     fig.suptitle("designs on the same cases (the other grid inputs at their first value)")
     return fig
 
