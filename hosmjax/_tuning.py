@@ -1688,7 +1688,13 @@ def plot_convergence(histories: dict[str, list[dict]], stem) -> list[str]:
 
 def plot_front(points: list[dict], stem) -> list[str]:
     """Held-out p95 RMS tracking error against the mean chattering (over the paper's), per
-    method, one point per chattering budget."""
+    method, one point per chattering budget (`front_figure`), saved as `stem`.png/.pdf."""
+    return save_figure(front_figure(points), str(stem))
+
+
+def front_figure(points: list[dict]):
+    """The figure of `plot_front`: each point labelled with its budget; budgets at which a
+    method ends on the same design share one label."""
     fig, ax = new_figure(figsize=(6, 4.2))
     names = [r["design"] for r in points[0]["held_out"]]
     for name in names:
@@ -1698,14 +1704,22 @@ def plot_front(points: list[dict], stem) -> list[str]:
         if name == "paper":
             ax.plot(xs[:1], ys[:1], "k*", markersize=12, label="paper")
             continue
-        ax.plot(xs, ys, marker="o", label=name)
+        line = ax.plot(xs, ys, marker="o", label=name)[0]
+        # one label per distinct design: budgets that end on the same design share it (two
+        # labels drawn over each other read as another number); the methods' labels sit on
+        # alternate sides of their points, since their fronts can meet
+        below = len(ax.get_lines()) % 2 == 0
+        labels: dict[tuple[float, float], list[str]] = {}
         for p, x, y in zip(points, xs, ys, strict=True):
-            ax.annotate(f"{p['ratio']:g}", (x, y), textcoords="offset points", xytext=(4, 4),
-                        fontsize=7)  # fmt: skip
+            labels.setdefault((x, y), []).append(f"{p['ratio']:g}")
+        for (x, y), budgets in labels.items():
+            ax.annotate(", ".join(budgets), (x, y), textcoords="offset points",
+                        xytext=(4, -10 if below else 4), fontsize=7,
+                        color=line.get_color())  # fmt: skip
     ax.set_xlabel("held-out mean rotor-force total variation / paper's")
     ax.set_ylabel("held-out p95 RMS tracking error [m]")
     ax.set_yscale("log")
     ax.grid(True, alpha=0.3)
     ax.legend()
     ax.set_title("trade-off front (labels: chattering budget)")
-    return save_figure(fig, str(stem))
+    return fig

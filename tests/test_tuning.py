@@ -616,3 +616,20 @@ def test_interrupted_tuning_resumes_to_the_same_result(small_problem, tmp_path):
     with pytest.raises(ValueError, match="checkpoint .* of another run"):
         hj.tune_random(tuner, paper, cases, cases, checkpoint=tmp_path / "tune_cma.pkl",
                        batches=1)  # fmt: skip
+
+
+def test_front_labels_each_design_once():
+    """A method that ends on the same design at two budgets gets one label naming both (two
+    labels drawn over each other read as another number); every budget is named."""
+    from hosmjax._tuning import front_figure
+
+    def point(ratio, random_tv):
+        rows = [{"design": "paper", "chattering_ratio": 1.0, "rms_p95": 0.07},
+                {"design": "gradient", "chattering_ratio": ratio, "rms_p95": 0.01 / ratio},
+                {"design": "random", "chattering_ratio": random_tv, "rms_p95": 0.04}]  # fmt: skip
+        return {"ratio": ratio, "held_out": rows}
+
+    fig = front_figure([point(1.0, 0.65), point(1.5, 1.465), point(2.0, 1.465)])
+    texts = [t.get_text() for t in fig.axes[0].texts]
+    # the gradient's three designs, and random search's two: budgets 1.5 and 2 share one
+    assert sorted(texts) == sorted(["1", "1.5", "2", "1", "1.5, 2"]), texts
