@@ -241,10 +241,13 @@ def compute_claims(datasets: dict) -> list[dict]:
             tv[f"{batch}/{case}"] = (
                 _tv_per_second(tf, f, t0) if not np.isfinite(ft) else float("inf")
             )
+    # both HOSM loops against the baseline: with compensation (the paper's design) and
+    # without (like the baseline, which has no disturbance estimate to compensate with)
     n_ok, n = 0, 0
-    for case in ("a-literal", "a-literal-noisy"):
-        n += 1
-        n_ok += tv[f"hosm_fullrate/{case}"] < tv[f"fd_fullrate/{case}"]
+    for loop in ("hosm_fullrate", "hosm_nocomp_fullrate"):
+        for case in ("a-literal", "a-literal-noisy"):
+            n += 1
+            n_ok += tv[f"{loop}/{case}"] < tv[f"fd_fullrate/{case}"]
     fd_fail = {
         str(c): float(v)
         for c, v in zip(datasets["fd_fullrate"].case.values,
@@ -262,8 +265,9 @@ def compute_claims(datasets: dict) -> list[dict]:
             + "; FD fail time "
             + ", ".join(f"{k} {_fmt(v)} s" for k, v in fd_fail.items()),
             values={"tv": tv, "fd_fail_time": fd_fail},
-            rule="holds if the HOSM loop's TV is below the baseline's both without and with "
-            "noise, partly if in one of the two, otherwise does not hold",
+            rule="holds if the TV of both HOSM loops (with and without compensation) is below "
+            "the baseline's both without and with noise, partly if in some of these four "
+            "comparisons, otherwise does not hold",
             verdict=_verdict(n_ok, n),
         )
     )
