@@ -1697,7 +1697,7 @@ def front_figure(points: list[dict]):
     method ends on the same design share one label."""
     fig, ax = new_figure(figsize=(6, 4.2))
     names = [r["design"] for r in points[0]["held_out"]]
-    for name in names:
+    for j, name in enumerate(names):
         rows = [next(r for r in p["held_out"] if r["design"] == name) for p in points]
         xs = [r["chattering_ratio"] for r in rows]
         ys = [r["rms_p95"] for r in rows]
@@ -1708,7 +1708,7 @@ def front_figure(points: list[dict]):
         # one label per distinct design: budgets that end on the same design share it (two
         # labels drawn over each other read as another number); the methods' labels sit on
         # alternate sides of their points, since their fronts can meet
-        below = len(ax.get_lines()) % 2 == 0
+        below = j % 2 == 1
         labels: dict[tuple[float, float], list[str]] = {}
         for p, x, y in zip(points, xs, ys, strict=True):
             labels.setdefault((x, y), []).append(f"{p['ratio']:g}")
