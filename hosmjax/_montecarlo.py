@@ -858,6 +858,8 @@ def merge_chunks(out: str | os.PathLike, partial: bool = False) -> xr.Dataset:
     chunk_dir = out / "chunks"
     ranges = _done_ranges(chunk_dir)
     if not ranges:
+        if not out.is_dir():
+            raise ValueError(f"{out} is not a directory (a study's output directory)")
         raise ValueError(f"{out} holds no chunk files")
     study = parse_study((out / "study.toml").read_text())
     parts = _open_all(chunk_dir / f"cases_{a:08d}_{b:08d}.nc" for a, b in ranges)

@@ -82,6 +82,11 @@ def test_os_errors_are_one_line_naming_the_file(tmp_path, capsys):
     _one_line_error(capsys, str(missing))
     assert cli_main(["montecarlo", str(tmp_path), "--out", str(tmp_path / "o")]) == 2
     _one_line_error(capsys, str(tmp_path))
+    # a report of a study directory that is not there says so (not "holds no chunk files")
+    assert cli_main(["report", str(tmp_path / "no_study")]) == 2
+    _one_line_error(capsys, str(tmp_path / "no_study"), "is not a directory")
+    assert cli_main(["report", str(tmp_path)]) == 2
+    _one_line_error(capsys, str(tmp_path), "holds no chunk files")
 
 
 def test_a_cluster_run_without_dask_is_one_line(monkeypatch, tmp_path, capsys):
