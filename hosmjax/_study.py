@@ -250,7 +250,7 @@ def _fixed_value(q: Quantity, value, where: str):
             f"{where} must be a number or have shape {q.shape}; got shape {arr.shape}"
         ) from None
     if not q.in_range(arr):
-        raise ValueError(f"{where} must lie in {q.range_text()}; got {arr.ravel().tolist()}"
+        raise ValueError(f"{where} must lie in {q.range_text()}; got {arr.tolist()}"
                          + _HINTS.get(q.name, ""))  # fmt: skip
     return int(value) if q.kind == "int" else arr
 

@@ -1558,9 +1558,11 @@ def _tuning_outputs(out: Path) -> list[Path]:
 
 def prepare_tuning_output(path: str | Path, out: str | Path, resume: bool = False,
                           force: bool = False, **overrides) -> None:  # fmt: skip
-    """Check the output directory of a tuning run before any work: a directory that holds a
-    run is refused unless `resume` (which requires the same tuning file, compared by value,
-    and the same overrides, naming the keys that differ) or `force` (which removes it).
+    """Check the tuning file and the output directory of a tuning run before any work: a
+    directory that holds a run is refused unless `resume` (which requires the same tuning
+    file, compared by value, and the same overrides, naming the keys that differ) or `force`
+    (which removes it). A run that ended before its first result (only its ``run.json``) holds
+    nothing to keep, and is replaced.
 
     `force` also removes the command's compilation cache (``OUT/jax_cache``, kept by the
     command line): its programs serve the resumption of an interrupted run, and a new run
@@ -1568,8 +1570,14 @@ def prepare_tuning_output(path: str | Path, out: str | Path, resume: bool = Fals
     wall-time budgets than the first run had, the gradient (the largest program) most."""
     out = check_output_dir(out, "--out")
     text = _read_tuning_file(path)
+    parse_tuning(text)  # a file with a bad key or value is refused before anything is written
     record = dict(tuning_file=text, overrides={k: v for k, v in overrides.items() if v is not None})
     existing = _tuning_outputs(out)
+    if [p.name for p in existing] == [RUN_FILE]:
+        # a run that ended before its first result (an error while its batches were built, an
+        # interrupt while compiling) has nothing to keep or resume: it starts afresh
+        (out / RUN_FILE).unlink()
+        existing = []
     if force:
         shutil.rmtree(out / COMPILE_CACHE, ignore_errors=True)
     if existing and force:

@@ -69,9 +69,9 @@ def check_range(
     bad = ~inside(arr, low=low, high=high, low_inclusive=low_inclusive,
                   high_inclusive=high_inclusive)  # fmt: skip
     if np.any(bad):
-        offending = arr[bad].ravel()[:3]
+        offending = arr.item() if arr.ndim == 0 else arr[bad].ravel()[:3].tolist()
         rng = interval_text(low, high, low_inclusive, high_inclusive)
-        raise ValueError(f"{name} must lie in {rng}{note}; got {offending.tolist()}")
+        raise ValueError(f"{name} must lie in {rng}{note}; got {offending}")
 
 
 def interval_text(low=None, high=None, low_inclusive=False, high_inclusive=False) -> str:

@@ -197,6 +197,30 @@ def test_tune_refuses_an_existing_run_unless_resumed_or_forced(tmp_path, capsys)
 
 
 
+def test_a_tuning_run_that_ended_before_any_result_blocks_no_later_run(tmp_path, capsys):
+    """A bad tuning file is refused in one line before anything is written; a run that ended
+    before its first result (only its run.json: an error while its batches were built, an
+    interrupt while compiling) is replaced by the next one, with another file too."""
+    import json
+
+    from hosmjax._tuning import prepare_tuning_output
+
+    text = open("sweeps/tuning.toml").read()
+    bad = tmp_path / "bad.toml"
+    bad.write_text(text.replace("budget_s = 300.0", "budget_s = 0.0"))
+    out = tmp_path / "run"
+    assert cli_main(["tune", str(bad), "--out", str(out)]) == 2
+    _one_line_error(capsys, "tuning.budget_s must lie in (0.0, inf); got 0.0")
+    assert not out.exists()
+    study = tmp_path / "t.toml"
+    study.write_text(text)
+    prepare_tuning_output(study, out, steps=2)
+    study.write_text(text.replace("budget_s = 300.0", "budget_s = 200.0"))
+    prepare_tuning_output(study, out)  # nothing computed yet: not refused
+    assert json.loads((out / "run.json").read_text()) == {"tuning_file": study.read_text(),
+                                                           "overrides": {}}  # fmt: skip
+
+
 def _tiny_tuning(tmp_path):
     text = (open("sweeps/tuning.toml").read()
             .replace("duration = 8.0", "duration = 0.3")
