@@ -1556,13 +1556,28 @@ def _tuning_outputs(out: Path) -> list[Path]:
         ("gains_", "history_", "checkpoint_", "convergence.", "front.", "ratio_")))  # fmt: skip
 
 
+def _run_differences(out: Path, record: dict) -> list[str]:
+    """What differs between the run recorded in ``OUT/run.json`` and `record` (the tuning
+    file's keys, and the overrides as ``--NAME``)."""
+    old = json.loads((out / RUN_FILE).read_text())
+    changed = study_differences(old["tuning_file"], record["tuning_file"])
+    return changed + value_differences(old["overrides"], record["overrides"], prefix="--")
+
+
+def _same_run(out: Path, record: dict) -> bool:
+    try:
+        return not _run_differences(out, record)
+    except (ValueError, KeyError, TypeError):  # a run.json that cannot be read
+        return False
+
+
 def prepare_tuning_output(path: str | Path, out: str | Path, resume: bool = False,
                           force: bool = False, **overrides) -> None:  # fmt: skip
     """Check the tuning file and the output directory of a tuning run before any work: a
     directory that holds a run is refused unless `resume` (which requires the same tuning
     file, compared by value, and the same overrides, naming the keys that differ) or `force`
     (which removes it). A run that ended before its first result (only its ``run.json``) holds
-    nothing to keep, and is replaced.
+    nothing to keep: it is resumed with `resume` and the same file, and otherwise replaced.
 
     `force` also removes the command's compilation cache (``OUT/jax_cache``, kept by the
     command line): its programs serve the resumption of an interrupted run, and a new run
@@ -1573,10 +1588,12 @@ def prepare_tuning_output(path: str | Path, out: str | Path, resume: bool = Fals
     parse_tuning(text)  # a file with a bad key or value is refused before anything is written
     record = dict(tuning_file=text, overrides={k: v for k, v in overrides.items() if v is not None})
     existing = _tuning_outputs(out)
-    if [p.name for p in existing] == [RUN_FILE]:
+    if [p.name for p in existing] == [RUN_FILE] and not (resume and _same_run(out, record)):
         # a run that ended before its first result (an error while its batches were built, an
-        # interrupt while compiling) has nothing to keep or resume: it starts afresh
+        # interrupt while compiling) has nothing to keep: a new run replaces it, and its
+        # compiled programs go too, as with `force`
         (out / RUN_FILE).unlink()
+        shutil.rmtree(out / COMPILE_CACHE, ignore_errors=True)
         existing = []
     if force:
         shutil.rmtree(out / COMPILE_CACHE, ignore_errors=True)
@@ -1590,9 +1607,7 @@ def prepare_tuning_output(path: str | Path, out: str | Path, resume: bool = Fals
         if not (out / RUN_FILE).exists():
             raise ValueError(f"{out} holds no {RUN_FILE} to resume from; use --force to start "
                              "over")  # fmt: skip
-        old = json.loads((out / RUN_FILE).read_text())
-        changed = study_differences(old["tuning_file"], text)
-        changed += value_differences(old["overrides"], record["overrides"], prefix="--")
+        changed = _run_differences(out, record)
         if changed:
             raise ValueError(
                 f"{out} holds a different tuning run: {', '.join(changed[:5])}"

@@ -200,7 +200,8 @@ def test_tune_refuses_an_existing_run_unless_resumed_or_forced(tmp_path, capsys)
 def test_a_tuning_run_that_ended_before_any_result_blocks_no_later_run(tmp_path, capsys):
     """A bad tuning file is refused in one line before anything is written; a run that ended
     before its first result (only its run.json: an error while its batches were built, an
-    interrupt while compiling) is replaced by the next one, with another file too."""
+    interrupt while compiling) resumes with the same file, and is otherwise replaced by the
+    next run, its compiled programs too (as with --force)."""
     import json
 
     from hosmjax._tuning import prepare_tuning_output
@@ -215,10 +216,14 @@ def test_a_tuning_run_that_ended_before_any_result_blocks_no_later_run(tmp_path,
     study = tmp_path / "t.toml"
     study.write_text(text)
     prepare_tuning_output(study, out, steps=2)
+    (out / "jax_cache").mkdir()  # the command line's compilation cache
+    prepare_tuning_output(study, out, resume=True, steps=2)  # the same run resumes: cache kept
+    assert (out / "jax_cache").is_dir()
     study.write_text(text.replace("budget_s = 300.0", "budget_s = 200.0"))
-    prepare_tuning_output(study, out)  # nothing computed yet: not refused
+    prepare_tuning_output(study, out, resume=True)  # another run: not refused, cache removed
     assert json.loads((out / "run.json").read_text()) == {"tuning_file": study.read_text(),
                                                            "overrides": {}}  # fmt: skip
+    assert not (out / "jax_cache").exists()
 
 
 def _tiny_tuning(tmp_path):
