@@ -1590,11 +1590,9 @@ def prepare_tuning_output(path: str | Path, out: str | Path, resume: bool = Fals
     existing = _tuning_outputs(out)
     if [p.name for p in existing] == [RUN_FILE] and not (resume and _same_run(out, record)):
         # a run that ended before its first result (an error while its batches were built, an
-        # interrupt while compiling) has nothing to keep: a new run replaces it, and its
-        # compiled programs go too, as with `force`
-        (out / RUN_FILE).unlink()
-        shutil.rmtree(out / COMPILE_CACHE, ignore_errors=True)
-        existing = []
+        # interrupt while compiling) has nothing to keep: a new run replaces it as `force`
+        # does, its compiled programs included
+        force = True
     if force:
         shutil.rmtree(out / COMPILE_CACHE, ignore_errors=True)
     if existing and force:
