@@ -57,23 +57,25 @@ chattering gradient removed (gradient projection onto the constraint's tangent; 
 tilted back from the limit, `restore`), plus the penalty's own gradient beyond the limit. An
 optax transformation (default: the direction normalised) turns it into a step, and
 `optax.scale_by_backtracking_linesearch` sets its length with the *exact* loop's training
-objective as the line search's value; a step is kept only if that objective falls, so the
-exact training objective is monotone over accepted steps by construction. The projection
-makes the step tangent to the limit as the surrogate sees it; near the limit the tracking
-term's gradient lies mostly along the limit's normal, so a small error of the surrogate
-there sends a tangent step across the limit, where the penalty is far steeper than the
-tracking term. Each trial design of the line search whose exact chattering is above a share
-`correction` of the limit is therefore first moved back to that level along the chattering
-gradient (one Newton step on the constraint, the second-order correction of SQP methods),
-and the step goes to the moved design. The pathwise derivative of a case through a long
-chattering horizon can blow up (its sensitivities grow exponentially where the sliding mode
-is lost); each case's gradient is clipped at a multiple of the median norm (`clip_rows`),
-and where the batch's gradient has exploded all the same, or two line searches along one
-gradient failed, the iteration takes the exact loop's ZO estimate instead. Either is
-evidence that the pathwise derivative does not describe the exact loop where the design is
-(a surrogate's bias is what is left of its gradient at a constrained optimum), so the FO
-gradient is then skipped for a number of iterations that doubles while it keeps failing. The
-best gains on a validation batch (exact loop) are returned.
+objective as the line search's value (computed on the host by the one compiled program of
+the exact loop that all of the run's evaluations use, `_linesearch_value`); a step is kept
+only if that objective falls, so the exact training objective is monotone over accepted
+steps by construction. The projection makes the step tangent to the limit as the surrogate
+sees it; near the limit the tracking term's gradient lies mostly along the limit's normal,
+so a small error of the surrogate there sends a tangent step across the limit, where the
+penalty is far steeper than the tracking term. Each trial design of the line search whose
+exact chattering is above a share `correction` of the limit is therefore first moved back to
+that level along the chattering gradient (one Newton step on the constraint, the
+second-order correction of SQP methods), and the step goes to the moved design. The pathwise
+derivative of a case through a long chattering horizon can blow up (its sensitivities grow
+exponentially where the sliding mode is lost); each case's gradient is clipped at a multiple
+of the median norm (`clip_rows`), and where the batch's gradient has exploded all the same,
+or two line searches along one gradient failed, the iteration takes the exact loop's ZO
+estimate instead. Either is evidence that the pathwise derivative does not describe the
+exact loop where the design is (a surrogate's bias is what is left of its gradient at a
+constrained optimum), so the FO gradient is then skipped for a number of iterations that
+doubles while it keeps failing. The best gains on a validation batch (exact loop) are
+returned.
 
 **Memory.** Each step is rematerialised in the reverse pass (`jax.checkpoint`): one carry per
 step is kept, and one step's intermediates at a time; `segment` also rematerialises segments
@@ -84,6 +86,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import itertools
 import json
 import math
 import os
@@ -628,32 +631,10 @@ def _estimate_program(tuner, template, frozen, v, key, w, cases, which, sigma, c
     return g, projected, est
 
 
-def _corrected_value(tuner, template, frozen, v, cases, normal, target):
-    r"""The exact batch objective of a trial design `v` after the chattering correction: where
-    its exact mean chattering is above `target` [N/s], `v` is first moved back to that level
-    along `normal` (the batch's chattering gradient at the step's start),
-    $v - \max(0, \overline{\mathrm{TV}}(v) - \text{target})\, n / \|n\|^2$ (the second-order
-    correction of SQP methods: one Newton step on the constraint); `target = 0` moves nothing.
-    Returns the objective and the mean chattering of the design evaluated last. One exact
-    simulation, in a loop run once or twice, so that the program holds one copy of it."""
-
-    def body(c):
-        u, _, _, k, _ = c
-        j, tv = tuner.exact_objectives(_combine(template, frozen, u), cases, batched=False)
-        value, tv = _finite(tuner.batch(j, tv)), jnp.mean(tv)
-        u, move = _chattering_move(u, tv, normal, jnp.where(k == 0, target, 0.0))
-        return u, value, move, k + 1, tv
-
-    zero = jnp.zeros((), v.dtype)
-    init = (v, zero, jnp.asarray(False), jnp.asarray(0), zero)
-    _, value, _, _, tv = jax.lax.while_loop(lambda c: (c[3] == 0) | c[2], body, init)
-    return value, tv
-
-
 def _chattering_move(u, chattering, normal, target):
-    """The Newton step of the correction: `u` moved back to the chattering level `target`
-    along `normal` where its exact mean `chattering` is above it (`target = 0`: never), and
-    whether it moved."""
+    """The Newton step of the chattering correction (`_Evaluator.corrected_value`): `u` moved
+    back to the chattering level `target` along `normal` where its exact mean `chattering` is
+    above it (`target = 0`: never), and whether it moved."""
     nn = jnp.dot(normal, normal)
     over = chattering - target
     move = (target > 0) & (over > 0) & (nn > 0) & jnp.isfinite(over)
@@ -661,29 +642,67 @@ def _chattering_move(u, chattering, normal, target):
 
 
 def _corrected_design(v, chattering, normal, target):
-    """The correction of `_corrected_value` on the host: the moved design, or `v` itself
-    where it does not move."""
+    """The correction's design: the moved design, or `v` itself where it does not move."""
     moved, move = _chattering_move(v, chattering, normal, target)
     return moved if bool(move) else v
 
 
-def _linesearch_value(v, cases, inv, tuner, template, frozen, normal, target):
+def _corrected_value(values, v, normal, target):
+    r"""The exact batch objective of a trial design `v` after the chattering correction: where
+    its exact mean chattering is above `target` [N/s], `v` is first moved back to that level
+    along `normal` (the batch's chattering gradient at the step's start),
+    $v - \max(0, \overline{\mathrm{TV}}(v) - \text{target})\, n / \|n\|^2$ (the second-order
+    correction of SQP methods: one Newton step on the constraint); `target = 0` moves nothing.
+    `values(u)` is the exact loop's batch objective and mean chattering of a design (one
+    simulation). Returns the objective and the mean chattering of the design evaluated last:
+    one simulation, or two where the design moves."""
+    value, chattering = values(v)
+    moved, move = _chattering_move(v, chattering, normal, target)
+    if bool(move):
+        value, chattering = values(moved)
+    return value, chattering
+
+
+# The evaluators whose line search is running, by token: the line search's value is
+# computed on the host (`_host_linesearch_value`) by the evaluator's exact-loop program.
+_LINE_SEARCHES: dict[int, _Evaluator] = {}
+_TOKENS = itertools.count()
+
+
+def _host_linesearch_value(token, v):
+    """The callback of `_linesearch_value`. An exception raised here (an interrupt, Ctrl-C
+    while the line search simulates) would reach the caller as XLA's runtime error of the
+    callback; it is kept instead, the line search's remaining trials are NaN (refused)
+    without a simulation, and `tune_gradient` raises it as it was once the program returns."""
+    ev = _LINE_SEARCHES[int(token)]
+    if ev.raised is None:
+        try:
+            return np.asarray(ev.linesearch_value(v), np.float64)
+        except BaseException as error:  # an interrupt above all
+            ev.raised = error
+    return np.asarray(np.nan, np.float64)
+
+
+def _linesearch_value(v, token):
     """The line search's value at a trial design: the exact training objective, over its
-    starting value, of the trial design after the chattering correction (`_corrected_value`)."""
-    return _corrected_value(tuner, template, frozen, v, cases, normal, target)[0] * inv
+    starting value, of the trial design after the chattering correction (`_corrected_value`,
+    run by `_Evaluator.linesearch_value`). It is computed on the host (`jax.pure_callback`)
+    by the one compiled program of the exact loop that all of a run's evaluations use
+    (`_case_values_program`), so that the line search's program holds no closed loop of its
+    own to compile, and its values are those of the evaluations the run records."""
+    shape = jax.ShapeDtypeStruct((), v.dtype)
+    return jax.pure_callback(_host_linesearch_value, shape, token, v)
 
 
-def _update_program(tuner, template, frozen, opt, v, state, g, value, cases, inv, normal,
-                    target):  # fmt: skip
+def _update_program(tuner, template, frozen, opt, v, state, g, value, inv, token):
     # The optimiser sees the objective over its starting value (`inv` = 1 / J_0): its steps
     # are then free of the objective's units, as the log-gain coordinates are. optax mixes
     # its int32 counters with floats: standard promotion there even when the caller runs
     # with jax_numpy_dtype_promotion="strict".
+    del tuner, template, frozen  # the loop runs in the line search's host evaluations
     with jax.numpy_dtype_promotion("standard"):
         step, state = opt.update(g * inv, state, v, value=value * inv, grad=g * inv,
-                                 value_fn=_linesearch_value, cases=cases, inv=inv, tuner=tuner,
-                                 template=template, frozen=frozen, normal=normal,
-                                 target=target)  # fmt: skip
+                                 value_fn=_linesearch_value, token=token)  # fmt: skip
     ls = state[-1]
     return v + step, state, ls.value / inv, ls.info.num_linesearch_steps, ls.learning_rate
 
@@ -737,6 +756,9 @@ class _Evaluator:
         self.history: list[dict] = []
         self.sims = 0.0
         self.best = None
+        self.line_search = None  # the running line search's (normal, target, inv, device)
+        self.trials = {}  # its evaluations (`trial_values`)
+        self.raised = None  # what its callback raised (`_host_linesearch_value`)
 
     def start(self) -> float:
         """The starting design's exact training objective, validated and recorded (step 0)."""
@@ -753,6 +775,34 @@ class _Evaluator:
         come back in one placement (`_on_host`), so that feeding them back compiles nothing
         new."""
         return _on_host(_compiled(program)(self.tuner, self.template, self.frozen, *args))
+
+    def trial_values(self, v):
+        """The exact loop's batch objective and mean chattering of design `v` on the training
+        batch, a trial of the running line search: kept, with its per-case objectives, in
+        `trials` until the next line search starts (`train_values`)."""
+        v = jnp.asarray(np.asarray(v))
+        out = self.run(_case_values_program, v, self.train)
+        self.trials[np.asarray(v).tobytes()] = out
+        return out[1], out[2]
+
+    def train_values(self, v):
+        """`_case_values_program` of design `v` on the training batch (per-case objectives,
+        batch objective, mean chattering) and whether it was simulated for it: a design the
+        last line search evaluated (a trial, or its corrected design) is not simulated again."""
+        kept = self.trials.get(np.asarray(v).tobytes())
+        if kept is not None:
+            return kept, False
+        return self.run(_case_values_program, jnp.asarray(v), self.train), True
+
+    def linesearch_value(self, v):
+        """The value of the running line search (`_linesearch_value`) at trial design `v`: the
+        exact training objective after the chattering correction along the step's `normal`
+        to its `target`, over the starting objective (`inv` = 1 / J_0)."""
+        normal, target, inv, device = self.line_search
+        # JAX runs a callback under its own default device (the callback's CPU): the
+        # caller's, restored, keeps the exact loop's compiled program the one of the run
+        with jax.default_device(device):
+            return _corrected_value(self.trial_values, v, normal, target)[0] * inv
 
     def exact(self, v, valid=False) -> float:
         cases = self.valid if valid else self.train
@@ -879,7 +929,8 @@ def tune_gradient(
     (`_corrected_value`: a second-order correction, which follows a curved limit and
     removes the part of the step along the limit's normal that a biased direction has); the
     step goes to the corrected design, and `sims` counts a trial once, its correction not
-    (0: no correction). Per-case gradients are clipped at `clip`
+    (0: no correction); the accepted design's values are the line search's, not simulated
+    again. Per-case gradients are clipped at `clip`
     times their median norm (`clip_rows`). Where the pathwise derivative explodes (more than a
     fraction `explode` of the cases clipped, or the gradient a thousand times longer than the
     first one) or two line searches along one FO gradient have failed, that iteration's
@@ -922,9 +973,19 @@ def tune_gradient(
             return jnp.asarray(chattering, ev.flat0.dtype)
         return target
 
-    def update(v, state, g, value, cases, inv, normal, target):
+    def update(v, state, g, value, inv, normal, target):
         value = jnp.asarray(value, v.dtype)  # strongly typed, like `inv`
-        return ev.run(_update_program, opt, v, state, g, value, cases, inv, normal, target)
+        token = next(_TOKENS)
+        ev.line_search = (normal, target, inv, jax.config.jax_default_device)
+        ev.trials, ev.raised = {}, None
+        _LINE_SEARCHES[token] = ev
+        try:
+            out = ev.run(_update_program, opt, v, state, g, value, inv, jnp.asarray(token))
+        finally:
+            del _LINE_SEARCHES[token]
+        if ev.raised is not None:
+            raise ev.raised
+        return out
 
     def case_values(v, cases):
         return ev.run(_case_values_program, v, cases)
@@ -1004,18 +1065,19 @@ def tune_gradient(
             continue
         normal = jnp.where(jnp.isfinite(est["chattering_grad"]), est["chattering_grad"], 0.0)
         level = step_target(chattering)
-        v_new, state, new_value, n_ls, lr = update(v, state, g, jnp.asarray(value), train, inv,
-                                                   normal, level)  # fmt: skip
+        v_new, state, new_value, n_ls, lr = update(v, state, g, jnp.asarray(value), inv, normal,
+                                                   level)  # fmt: skip
         ev.sims += int(n_ls)
         new_value = float(new_value)
         ok = bool(jnp.all(jnp.isfinite(v_new))) and np.isfinite(new_value) and new_value < value
         if ok and float(target) > 0:  # the line search's value is the corrected design's
-            tv_new = float(case_values(v_new, train)[2])
+            (_, _, tv_new), simulated = ev.train_values(v_new)  # a trial: not simulated again
+            tv_new = float(tv_new)
             moved = _corrected_design(v_new, tv_new, normal, level)
             # a moved design's chattering is its level, to second order (a Newton step)
             chattering = float(level) if moved is not v_new else tv_new
             v_new = _on_host(moved)
-            ev.sims += 1
+            ev.sims += simulated
         row = dict(step=k, estimator=which, alpha=est["alpha"], projected=bool(projected),
                    linesearch_steps=int(n_ls), step_scale=lr, accepted=ok,
                    exploded=exploded)  # fmt: skip
@@ -1032,8 +1094,9 @@ def tune_gradient(
             v, value = v_new, new_value
             accepted += 1
             if tuner.how != "mean":  # the per-case values that weight the cases' gradients
-                w = aggregate_weights(case_values(v, train)[0], tuner.how, tuner.level)
-                ev.sims += 1
+                (j_cases, _, _), simulated = ev.train_values(v)
+                w = aggregate_weights(j_cases, tuner.how, tuner.level)
+                ev.sims += simulated
             if accepted % eval_every == 0:
                 row["valid"] = ev.validate(v, value)
         elif which == "first":  # the FO gradient is kept while the design stays

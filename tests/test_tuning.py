@@ -285,7 +285,13 @@ def test_chattering_correction_is_a_newton_step_onto_the_limit(small_problem):
     there is at the target to second order in the overshoot, and the line search's value is
     the exact objective of the moved design; below the target, or with the target at 0,
     nothing moves."""
-    from hosmjax._tuning import _combine, _corrected_design, _corrected_value
+    from hosmjax._tuning import (
+        _case_values_program,
+        _combine,
+        _compiled,
+        _corrected_design,
+        _corrected_value,
+    )
 
     cases, cfg, _ = small_problem
     weights = hj.ObjectiveWeights(settle=0.2, chattering_limit=1.0, chattering_penalty=1.0)
@@ -316,8 +322,10 @@ def test_chattering_correction_is_a_newton_step_onto_the_limit(small_problem):
     v1 = v0 + 0.05 * n / jnp.linalg.norm(n)  # a step up the chattering
     exact_1, tv1 = exact_at(v1)
     target = jnp.asarray(0.5 * (tv0 + tv1))
-    value = eqx.filter_jit(_corrected_value)
-    got, tv_c = value(tuner, template, frozen, v1, cases, n, target)
+    def values(u):  # the line search's exact evaluations: the run's own program
+        return _compiled(_case_values_program)(tuner, template, frozen, u, cases)[1:]
+
+    got, tv_c = _corrected_value(values, v1, n, target)
     moved = _corrected_design(v1, tv1, n, target)
     assert float(jnp.linalg.norm(moved - v1)) > 0
     exact_m, exact_c = exact_at(moved)
@@ -325,7 +333,7 @@ def test_chattering_correction_is_a_newton_step_onto_the_limit(small_problem):
     assert abs(exact_c - float(target)) < 0.1 * abs(tv1 - float(target))  # Newton: 2nd order
     assert float(got) == pytest.approx(exact_m, rel=1e-12)
     for t in (jnp.asarray(tv1 + 1.0), jnp.asarray(0.0)):  # below the target, or no target
-        got, tv_c = value(tuner, template, frozen, v1, cases, n, t)
+        got, tv_c = _corrected_value(values, v1, n, t)
         assert float(tv_c) == pytest.approx(tv1, rel=1e-12)
         assert float(got) == pytest.approx(exact_1, rel=1e-12)
         assert _corrected_design(v1, tv1, n, t) is v1
@@ -401,6 +409,9 @@ def test_gradient_tuning_never_raises_the_exact_training_objective(small_problem
     assert "_probe" in compiled[: marks[0]] and len(marks) == len(history), (compiled, marks)
     again = [n for n in compiled[marks[1] :] if n.endswith("_program")]
     assert not again, compiled
+    # the line search's values come from the run's one program of the exact loop, called
+    # back from the line search's program: under the caller's settings, not compiled again
+    assert compiled.count("_case_values_program") <= 1, compiled
 
 
 @pytest.mark.slow  # a second set of programs: the zeroth-order estimate and the blend
@@ -436,6 +447,41 @@ def test_a_failing_first_order_gradient_is_reused_and_backed_off(small_problem):
     # the line search went on from its shortened step along the reused gradient
     assert first[1]["step_scale"] < first[0]["step_scale"]
 
+
+
+def test_an_interrupt_inside_the_line_search_is_raised_as_itself(small_problem, tmp_path,
+                                                                 monkeypatch):  # fmt: skip
+    """Ctrl-C while the line search simulates (its values are computed in a callback from
+    the line search's program, where XLA would turn any exception into its runtime error)
+    reaches the caller as `KeyboardInterrupt`, after no further simulation; the run resumed
+    from its checkpoint ends with the history and gains of an uninterrupted one."""
+    from hosmjax._tuning import _Evaluator
+
+    cases, cfg, weights = small_problem
+    tuner = hj.Tuner(base=hj.paper_loop(), config=cfg, weights=weights, segment=50)
+    paper = hj.TunableGains.paper()
+    kw = dict(steps=2, mask=MASK)
+    ref_best, ref = hj.tune_gradient(tuner, paper, cases, cases, **kw)
+    trial_values = _Evaluator.trial_values
+    calls = []
+
+    def interrupted(self, v):
+        calls.append(None)
+        if len(calls) == 2:  # the second trial design of the run's line searches
+            raise KeyboardInterrupt
+        return trial_values(self, v)
+
+    ckpt = tmp_path / "checkpoint.pkl"
+    with monkeypatch.context() as m:
+        m.setattr(_Evaluator, "trial_values", interrupted)
+        with pytest.raises(KeyboardInterrupt):
+            hj.tune_gradient(tuner, paper, cases, cases, checkpoint=ckpt, **kw)
+    assert len(calls) == 2  # the line search's later trials simulated nothing
+    best, history = hj.tune_gradient(tuner, paper, cases, cases, checkpoint=ckpt, **kw)
+    drop = ("wall",)
+    assert [{k: v for k, v in r.items() if k not in drop} for r in history] == [
+        {k: v for k, v in r.items() if k not in drop} for r in ref]  # fmt: skip
+    assert eqx.tree_equal(best, ref_best)
 
 def test_cma_and_random_search_keep_the_best_validated_gains(small_problem):
     cases, cfg, weights = small_problem
