@@ -632,7 +632,7 @@ def _estimate_program(tuner, template, frozen, v, key, w, cases, which, sigma, c
 
 
 def _chattering_move(u, chattering, normal, target):
-    """The Newton step of the chattering correction (`_Evaluator.corrected_value`): `u` moved
+    """The Newton step of the chattering correction (`_corrected_value`): `u` moved
     back to the chattering level `target` along `normal` where its exact mean `chattering` is
     above it (`target = 0`: never), and whether it moved."""
     nn = jnp.dot(normal, normal)
@@ -757,7 +757,7 @@ class _Evaluator:
         self.sims = 0.0
         self.best = None
         self.line_search = None  # the running line search's (normal, target, inv, device)
-        self.trials = {}  # its evaluations (`trial_values`)
+        self.trials = {}  # the training batch's evaluations since it started (`train_values`)
         self.raised = None  # what its callback raised (`_host_linesearch_value`)
 
     def start(self) -> float:
@@ -776,23 +776,18 @@ class _Evaluator:
         new."""
         return _on_host(_compiled(program)(self.tuner, self.template, self.frozen, *args))
 
-    def trial_values(self, v):
-        """The exact loop's batch objective and mean chattering of design `v` on the training
-        batch, a trial of the running line search: kept, with its per-case objectives, in
-        `trials` until the next line search starts (`train_values`)."""
-        v = jnp.asarray(np.asarray(v))
-        out = self.run(_case_values_program, v, self.train)
-        self.trials[np.asarray(v).tobytes()] = out
-        return out[1], out[2]
-
     def train_values(self, v):
         """`_case_values_program` of design `v` on the training batch (per-case objectives,
-        batch objective, mean chattering) and whether it was simulated for it: a design the
-        last line search evaluated (a trial, or its corrected design) is not simulated again."""
-        kept = self.trials.get(np.asarray(v).tobytes())
+        batch objective, mean chattering) and whether it was simulated for it: the values are
+        kept in `trials` until the next line search starts, so that a design the last line
+        search evaluated (a trial, or its corrected design) is not simulated again."""
+        key = np.asarray(v).tobytes()
+        kept = self.trials.get(key)
         if kept is not None:
             return kept, False
-        return self.run(_case_values_program, jnp.asarray(v), self.train), True
+        out = self.run(_case_values_program, jnp.asarray(np.asarray(v)), self.train)
+        self.trials[key] = out
+        return out, True
 
     def linesearch_value(self, v):
         """The value of the running line search (`_linesearch_value`) at trial design `v`: the
@@ -802,7 +797,8 @@ class _Evaluator:
         # JAX runs a callback under its own default device (the callback's CPU): the
         # caller's, restored, keeps the exact loop's compiled program the one of the run
         with jax.default_device(device):
-            return _corrected_value(self.trial_values, v, normal, target)[0] * inv
+            values = lambda u: self.train_values(u)[0][1:]
+            return _corrected_value(values, v, normal, target)[0] * inv
 
     def exact(self, v, valid=False) -> float:
         cases = self.valid if valid else self.train
@@ -987,9 +983,6 @@ def tune_gradient(
             raise ev.raised
         return out
 
-    def case_values(v, cases):
-        return ev.run(_case_values_program, v, cases)
-
     names = ("v", "state", "value", "inv", "key", "accepted", "k", "last", "rejected", "norm0",
              "skip_first", "backoff", "w", "chattering")  # the loop's state, checkpointed
     saved = ev.restore()
@@ -997,7 +990,7 @@ def tune_gradient(
         v = ev.flat0
         with jax.numpy_dtype_promotion("standard"):
             state = _on_host(opt.init(v))
-        j_cases, value, chattering = case_values(v, train)
+        (j_cases, value, chattering), _ = ev.train_values(v)
         chattering = float(chattering)  # the design's exact mean chattering
         ev.sims += 1
         value = float(value)

@@ -462,18 +462,18 @@ def test_an_interrupt_inside_the_line_search_is_raised_as_itself(small_problem, 
     paper = hj.TunableGains.paper()
     kw = dict(steps=2, mask=MASK)
     ref_best, ref = hj.tune_gradient(tuner, paper, cases, cases, **kw)
-    trial_values = _Evaluator.trial_values
+    train_values = _Evaluator.train_values
     calls = []
 
     def interrupted(self, v):
         calls.append(None)
-        if len(calls) == 2:  # the second trial design of the run's line searches
+        if len(calls) == 2:  # the first line search's first trial (the start's is the first)
             raise KeyboardInterrupt
-        return trial_values(self, v)
+        return train_values(self, v)
 
     ckpt = tmp_path / "checkpoint.pkl"
     with monkeypatch.context() as m:
-        m.setattr(_Evaluator, "trial_values", interrupted)
+        m.setattr(_Evaluator, "train_values", interrupted)
         with pytest.raises(KeyboardInterrupt):
             hj.tune_gradient(tuner, paper, cases, cases, checkpoint=ckpt, **kw)
     assert len(calls) == 2  # the line search's later trials simulated nothing
