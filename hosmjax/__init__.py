@@ -95,7 +95,10 @@ _EXPORTS = {
         "tune_mask",
     ),
     "._host": (
+        "MULTI_OUTPUT_FUSION",
+        "multi_output_fusion",
         "split_host_devices",
+        "use_multi_output_fusion",
     ),
     "._lie": (
         "RELATIVE_DEGREE",
@@ -353,7 +356,10 @@ if TYPE_CHECKING:
         tune_mask,
     )
     from ._host import (
+        MULTI_OUTPUT_FUSION,
+        multi_output_fusion,
         split_host_devices,
+        use_multi_output_fusion,
     )
     from ._lie import (
         RELATIVE_DEGREE,
@@ -557,6 +563,7 @@ __all__ = [
     "LieDerivatives",
     "LinearObserverState",
     "LoopState",
+    "MULTI_OUTPUT_FUSION",
     "MetricChain",
     "NoDisturbance",
     "OUTPUT_NAMES",
@@ -641,6 +648,7 @@ __all__ = [
     "loop_from_gains",
     "loop_gains",
     "monte_carlo_metrics",
+    "multi_output_fusion",
     "named_solver",
     "outer_loop",
     "output",
@@ -700,6 +708,7 @@ __all__ = [
     "tuning_metrics",
     "tuning_problem",
     "use_compilation_cache",
+    "use_multi_output_fusion",
     "wind_process",
     "write_dataset",
     "zeroth_order_samples",

@@ -243,8 +243,8 @@ def _cmd_tune(args) -> int:
 
 def _cmd_bench(args) -> int:
     """Run the benchmark suite `experiments/benchmarks/suite.py` of the repository in a fresh
-    process, with the host split into one XLA device per core (this must be set before JAX
-    starts)."""
+    process, with the host split into one XLA device per core and (by the suite) XLA's
+    multi-output fusion on unless ``--no-fusion``; both are set before JAX starts."""
     relative = "experiments/benchmarks/suite.py"
     suite = _checkout_with(relative, "bench") / relative
     if Path(args.out).exists() and not args.force:
@@ -259,6 +259,8 @@ def _cmd_bench(args) -> int:
             cmd += ["--" + flag.replace("_", "-"), *map(str, values)]
     if args.quick:
         cmd.append("--quick")
+    if args.no_fusion:  # the suite turns XLA's multi-output fusion on otherwise
+        cmd.append("--no-fusion")
     return subprocess.run(cmd, env=env, check=False).returncode
 
 
@@ -324,6 +326,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="continue an interrupted run in --out from its checkpoints")
     t.add_argument("--force", action="store_true", help="discard a tuning run in --out")
     _compile_cache_option(t)
+    _fusion_option(t)
     t.set_defaults(func=_cmd_tune)
 
     f = sub.add_parser("figures", help="reproduce the paper's section V figures")
@@ -360,6 +363,7 @@ def build_parser() -> argparse.ArgumentParser:
     where.add_argument("--cluster", default=None, metavar="local:N", type=_cluster_arg,
                        help="run the chunks on a Dask LocalCluster of N worker processes")
     _compile_cache_option(mc)
+    _fusion_option(mc)
     mc.set_defaults(func=_cmd_montecarlo)
 
     c = sub.add_parser("compare", help="run the same sampled cases through several designs")
@@ -374,6 +378,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--yes", action="store_true",
                    help="run a comparison over a quarter of the memory")  # fmt: skip
     _compile_cache_option(c)
+    _fusion_option(c)
     c.set_defaults(func=_cmd_compare)
 
     b = sub.add_parser("bench", help="benchmark suite: throughput, stages, NumPy yardstick")
@@ -389,6 +394,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--duration", type=float, default=None, help="simulated seconds per run")
     b.add_argument("--repeats", type=int, default=None)
     b.add_argument("--tuning-modes", nargs="+", default=None, choices=("forward", "reverse"))
+    _fusion_option(b)
     b.set_defaults(func=_cmd_bench)
 
     r = sub.add_parser("report", help="summarise a Monte Carlo study directory")
@@ -409,6 +415,14 @@ def _compile_cache_option(parser: argparse.ArgumentParser) -> None:
                         "keeps them in OUT/jax_cache, so that a resumed or repeated "
                         "run of the same shapes loads them; JAX_COMPILATION_CACHE_DIR, where "
                         "set, is used instead)")  # fmt: skip
+
+
+def _fusion_option(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--no-fusion", action="store_true",
+                        help="leave XLA's multi-output fusion off (by default a command-line "
+                        "run turns it on, unless XLA_FLAGS gives --xla_backend_extra_options: "
+                        "the same results to rounding, faster; the README's performance "
+                        "section)")  # fmt: skip
 
 
 def _enable_x64() -> None:
@@ -441,8 +455,11 @@ def main(argv: list[str] | None = None) -> int:
     process = argv is None and writes_dir
     if process:
         # a command-line process, before JAX's backend starts: the Monte Carlo chunks and
-        # the tuning batches are laid out over every core (`run_study`, `shard_cases`)
+        # the tuning batches are laid out over every core (`run_study`, `shard_cases`), and
+        # XLA fuses a value several loops consume into one loop (`use_multi_output_fusion`)
         hj.split_host_devices()
+        if not args.no_fusion:
+            hj.use_multi_output_fusion()
     _enable_x64()
     try:
         if writes_dir:  # before any work

@@ -33,7 +33,10 @@ output directory shared; its chunk files are these, so a study resumes either wa
 Reproducibility: inputs, status codes and failure times do not depend on the chunking, the
 devices or the machines; the metrics are bitwise identical for the same per-device batch
 program and agree to about 1e-15 (relative) between differently sharded programs, which XLA
-compiles with different fusions.
+compiles with different fusions. XLA's multi-output fusion (`multi_output_fusion`, on in the
+command line's runs) changes the metrics by rounding only; every chunk file records in its
+attribute ``xla_multi_output_fusion`` (0 or 1) whether its process had it on, and a study
+merged from chunks that differ there records ``"mixed"`` and warns.
 """
 
 from __future__ import annotations
@@ -46,6 +49,7 @@ import re
 import shutil
 import time
 import tomllib
+import warnings
 from pathlib import Path
 
 import jax
@@ -75,6 +79,7 @@ from ._gains import (
     loop_gains,
     same_gains,
 )
+from ._host import multi_output_fusion
 from ._metrics import (
     METRIC_DIMS,
     METRIC_UNITS,
@@ -275,12 +280,13 @@ def build_case(
 
 def group_config(statics: dict, gradients: bool = False) -> SimulationConfig:
     """The `SimulationConfig` of a compiled group (logging at the metric decimation). The
-    plant's solver is ``simulation.solver``; ``"auto"`` is `UnrolledRK4` for a forward study
-    and diffrax's stage loop (`RK4`) where gradients are taken (`gradients=True`): the
+    plant's solver is ``simulation.solver``; ``"auto"`` is `UnrolledRK4` for a forward study,
+    and where gradients are taken (`gradients=True`) too if this process has XLA's
+    multi-output fusion on (`multi_output_fusion`), else diffrax's stage loop (`RK4`): the
     faster one of each (the README's performance section)."""
     name = str(statics["simulation.solver"])
     if name == "auto":
-        name = "rk4" if gradients else "unrolled_rk4"
+        name = "rk4" if gradients and not multi_output_fusion() else "unrolled_rk4"
     return SimulationConfig(
         dt=float(statics["simulation.dt"]),
         duration=float(statics["simulation.duration"]),
@@ -477,6 +483,8 @@ def chunk_dataset(study: Study, indices, inputs, metrics, *, gains: dict | None 
         "status_codes": json.dumps(dict(enumerate(STATUS_NAMES))),
         "grid_quantities": ",".join(study.static_grids + study.dynamic_grids),
         "varying_inputs": ",".join(n for n in study.varying() if n not in skip),
+        # how the chunk's process compiled it (results differ by rounding only)
+        "xla_multi_output_fusion": int(multi_output_fusion()),
     }
     attrs.update(_gains_attrs(gains))
     ds = xr.Dataset(data, coords=coords, attrs=attrs)
@@ -867,6 +875,11 @@ def merge_chunks(out: str | os.PathLike, partial: bool = False) -> xr.Dataset:
                    compat="override", join="outer", combine_attrs="override")  # fmt: skip
     _, first = np.unique(ds.case.values, return_index=True)
     ds = ds.isel(case=np.sort(first)).sortby("case")
+    fusion = {p.attrs.get("xla_multi_output_fusion") for p in parts} - {None}
+    if len(fusion) > 1:
+        ds.attrs["xla_multi_output_fusion"] = "mixed"
+        warnings.warn(f"{out}: some chunks were computed with XLA's multi-output fusion and "
+                      "some without (the same numbers to rounding)", stacklevel=2)  # fmt: skip
     if partial:
         ds.attrs["partial"] = 1
         return ds

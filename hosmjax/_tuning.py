@@ -118,6 +118,7 @@ from ._accumulators import (
 from ._compile import COMPILE_CACHE, backend_compiler_options
 from ._differentiator import SMOOTHING_MODES
 from ._gains import TUNABLE, TunableGains, save_gains, tune_mask
+from ._host import multi_output_fusion
 from ._montecarlo import (
     build_case,
     group_config,
@@ -1601,7 +1602,15 @@ def run_methods(problem: TuningProblem, *, weights: ObjectiveWeights | None = No
 
 
 RUN_FILE = "run.json"
-"""The record of a tuning run in its output directory: the tuning file and the overrides."""
+"""The record of a tuning run in its output directory: the tuning file, the overrides and the
+process's XLA settings (`_xla_settings`)."""
+
+
+def _xla_settings() -> dict:
+    """The XLA settings of this process that a tuning run depends on: multi-output fusion
+    (`multi_output_fusion`), which also picks the plant solver of ``simulation.solver =
+    "auto"`` (`group_config`), so a run resumes only with the setting it started with."""
+    return {"multi_output_fusion": multi_output_fusion()}
 
 
 def _tuning_outputs(out: Path) -> list[Path]:
@@ -1617,7 +1626,9 @@ def _run_differences(out: Path, record: dict) -> list[str]:
     file's keys, and the overrides as ``--NAME``)."""
     old = json.loads((out / RUN_FILE).read_text())
     changed = study_differences(old["tuning_file"], record["tuning_file"])
-    return changed + value_differences(old["overrides"], record["overrides"], prefix="--")
+    changed += value_differences(old["overrides"], record["overrides"], prefix="--")
+    # the process's XLA settings (a run recorded before they were kept is taken as it is)
+    return changed + value_differences(old.get("xla", record["xla"]), record["xla"], "XLA ")
 
 
 def _same_run(out: Path, record: dict) -> bool:
@@ -1642,7 +1653,8 @@ def prepare_tuning_output(path: str | Path, out: str | Path, resume: bool = Fals
     out = check_output_dir(out, "--out")
     text = _read_tuning_file(path)
     parse_tuning(text)  # a file with a bad key or value is refused before anything is written
-    record = dict(tuning_file=text, overrides={k: v for k, v in overrides.items() if v is not None})
+    record = dict(tuning_file=text, overrides={k: v for k, v in overrides.items() if v is not None},
+                  xla=_xla_settings())  # fmt: skip
     existing = _tuning_outputs(out)
     if [p.name for p in existing] == [RUN_FILE] and not (resume and _same_run(out, record)):
         # a run that ended before its first result (an error while its batches were built, an
@@ -1704,6 +1716,7 @@ def _summary(problem, result, setup_s, total_s) -> dict:
         paper_chattering=problem.paper_chattering,
         chattering_limit_ratio=result["chattering_limit_ratio"], setup_s=setup_s,
         total_s=total_s, wall_s={m: r["wall_s"] for m, r in result["runs"].items()},
+        xla=_xla_settings(), plant_solver=type(problem.config.solver).__name__,
         histories={m: r["history"] for m, r in result["runs"].items()},
         held_out=result["held_out"],
         gains={name: g.to_dict() for name, g in result["designs"].items()},

@@ -9,14 +9,25 @@ pytest-xdist controller, or pytest itself without workers) and removed when it e
 every later process load such a program instead of compiling it again. The environment
 carries the directory to the worker processes and to the commands the tests start. A loaded
 program is the one that was compiled, so no result changes; JAX still logs each load as a
-compilation, so the tests that count compilations count the same."""
+compilation, so the tests that count compilations count the same.
+
+XLA's multi-output fusion is on for the run, as in the command line's processes
+(`use_multi_output_fusion`), so that the in-process results and those of the commands the
+tests start come from the same programs; `tests/test_host.py` runs a study without it."""
 
 import atexit
 import os
 import shutil
+import sys
 import tempfile
 
-import jax
+import hosmjax as hj  # loads no JAX
+
+if "jax" not in sys.modules:  # the environment, read when JAX's backend starts
+    hj.use_multi_output_fusion()
+assert hj.multi_output_fusion(), "XLA_FLAGS: the test run needs XLA's multi-output fusion"
+
+import jax  # noqa: E402
 
 _CACHE = "HOSMJAX_TEST_COMPILATION_CACHE"
 if _CACHE not in os.environ:

@@ -1,6 +1,7 @@
 """The command line's one error path: expected failures print one line naming the file or
 option and exit with 2 (130 for Ctrl-C), outputs are checked before any work."""
 
+import json
 import os
 
 import pytest
@@ -169,10 +170,10 @@ def test_oversized_requests_are_refused_before_any_work(tmp_path, capsys, no_sim
     _one_line_error(capsys, "5000000 samples", "--log-every", "--yes")
 
 
-def test_tune_refuses_an_existing_run_unless_resumed_or_forced(tmp_path, capsys):
+def test_tune_refuses_an_existing_run_unless_resumed_or_forced(tmp_path, capsys, monkeypatch):
     """One overwrite rule: a directory holding a tuning run is refused, --resume needs the
-    same tuning file (compared by value, comments aside) and names what differs, --force
-    clears it. All before any simulation."""
+    same tuning file (compared by value, comments aside) and XLA setting, and names what
+    differs, --force clears it. All before any simulation."""
     from hosmjax._tuning import prepare_tuning_output
 
     study = tmp_path / "t.toml"
@@ -189,6 +190,17 @@ def test_tune_refuses_an_existing_run_unless_resumed_or_forced(tmp_path, capsys)
         prepare_tuning_output(study, out, resume=True, steps=3)
     study.write_text(text.replace("budget_s = 300.0", "budget_s = 200.0"))
     with pytest.raises(ValueError, match=r"tuning.budget_s \(300.0 -> 200.0\)"):
+        prepare_tuning_output(study, out, resume=True, steps=2)
+    study.write_text(text)
+    # XLA's multi-output fusion (on in this run) picks the gradient's plant solver: a run
+    # started with it resumes only with it (a run.json without the record resumes anyway)
+    with monkeypatch.context() as m:
+        m.setenv("XLA_FLAGS", "")
+        with pytest.raises(ValueError, match=r"XLA multi_output_fusion \(True -> False\)"):
+            prepare_tuning_output(study, out, resume=True, steps=2)
+        record = json.loads((out / "run.json").read_text())
+        assert record.pop("xla") == {"multi_output_fusion": True}
+        (out / "run.json").write_text(json.dumps(record))
         prepare_tuning_output(study, out, resume=True, steps=2)
     (out / "jax_cache").mkdir()  # the command line's compilation cache: --force clears it
     (out / "jax_cache" / "entry").write_bytes(b"")
@@ -221,8 +233,9 @@ def test_a_tuning_run_that_ended_before_any_result_blocks_no_later_run(tmp_path,
     assert (out / "jax_cache").is_dir()
     study.write_text(text.replace("budget_s = 300.0", "budget_s = 200.0"))
     prepare_tuning_output(study, out, resume=True)  # another run: not refused, cache removed
-    assert json.loads((out / "run.json").read_text()) == {"tuning_file": study.read_text(),
-                                                           "overrides": {}}  # fmt: skip
+    assert json.loads((out / "run.json").read_text()) == {
+        "tuning_file": study.read_text(), "overrides": {}, "xla": {"multi_output_fusion": True}
+    }
     assert not (out / "jax_cache").exists()
 
 

@@ -117,6 +117,7 @@ def interrupt_when(cmd, env, ready, timeout=600.0):
 def _env(tmp, devices=1):
     env = dict(os.environ)
     env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+    hj.use_multi_output_fusion(env)  # as this run has it, whoever imports JAX first
     # the run's compilation cache (conftest.py) comes with os.environ
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
     return env
@@ -339,6 +340,41 @@ def test_two_devices_other_chunk_size_killed_and_resumed(reference, tmp_path):
     assert sorted(f.name for f in (out / hj.COMPILE_CACHE).iterdir()) == cached
     _assert_same_study(read_results(out), ref)
     assert not list((out / "chunks").glob("*.partial"))  # the killed writer's, removed
+
+
+def test_without_multi_output_fusion_the_same_study_to_rounding(reference, tmp_path):
+    """A command-line run with --no-fusion (XLA's multi-output fusion off, as a library call
+    without the flag has it; the test run has it on) gives the reference study to rounding
+    on this short horizon (the chattering of a long one amplifies rounding as it amplifies a
+    1e-15 change of the initial state), and each dataset records its setting. A study
+    resumed with the other setting merges with the attribute "mixed" and a warning."""
+    _, ref = reference
+    assert ref.attrs["xla_multi_output_fusion"] == 1
+    (tmp_path / "study.toml").write_text(STUDY)
+    out = tmp_path / "plain"
+    cmd = [sys.executable, "-m", "hosmjax", "montecarlo", str(tmp_path / "study.toml"),
+           "--out", str(out), "--chunk-size", str(CHUNK), "--no-progress", "--no-plots",
+           "--no-fusion"]  # fmt: skip
+    env = dict(_env(tmp_path), XLA_FLAGS="--xla_force_host_platform_device_count=1")
+    p = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-2000:]
+    ds = read_results(out)
+    assert ds.attrs["xla_multi_output_fusion"] == 0
+    for name in ref.data_vars:
+        if ref[name].attrs.get("role") == "metric" and ref[name].dtype.kind == "f":
+            if name != "fail_time":
+                xr.testing.assert_allclose(ds[name], ref[name], rtol=1e-10, atol=0)
+                continue
+        xr.testing.assert_identical(ds[name], ref[name])
+    # the last chunk again, in this process (fusion on)
+    (out / "results.nc").unlink()
+    (out / "traces.nc").unlink()
+    last = sorted((out / "chunks").glob("cases_*.nc"))[-1]
+    last.unlink()
+    with pytest.warns(UserWarning, match="multi-output fusion and some without"):
+        mixed = run_study(parse_study(STUDY), out, chunk_size=CHUNK, resume=True)
+    assert mixed.attrs["xla_multi_output_fusion"] == "mixed"
+    xr.testing.assert_allclose(mixed.drop_attrs(), ref.drop_attrs(), rtol=1e-10)
 
 
 def _xla_compile_times(log: str) -> dict[str, float]:

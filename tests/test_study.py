@@ -246,14 +246,25 @@ def test_quantity_order_is_append_only():
     assert tuple(q.name for q in hj.QUANTITIES[: len(PINNED_ORDER)]) == PINNED_ORDER
 
 
-def test_plant_solver_auto_is_unrolled_forward_and_the_stage_loop_for_gradients():
-    """`simulation.solver = "auto"` steps a Monte Carlo study with `UnrolledRK4` and a tuning
-    study's gradients with diffrax's stage loop; a named solver is taken as it is."""
+@pytest.mark.parametrize("fusion", [True, False])
+def test_plant_solver_auto_follows_the_fusion_setting_where_gradients_are_taken(
+    monkeypatch, fusion
+):
+    """`simulation.solver = "auto"` steps a Monte Carlo study with `UnrolledRK4`, and a
+    tuning study's gradients with it too where this process has XLA's multi-output fusion on
+    (read from ``XLA_FLAGS``), else with diffrax's stage loop; a named solver is taken as it
+    is."""
     from hosmjax._montecarlo import group_config
 
+    flags = f"--xla_backend_extra_options={hj.MULTI_OUTPUT_FUSION}" if fusion else ""
+    monkeypatch.setenv("XLA_FLAGS", flags)
     statics = parse_study(BASE).groups()[0]
     assert statics["simulation.solver"] == "auto"
     assert isinstance(group_config(statics).solver, hj.UnrolledRK4)
-    assert group_config(statics, gradients=True).solver == hj.RK4(scan_kind="bounded")
+    gradients = group_config(statics, gradients=True).solver
+    if fusion:
+        assert isinstance(gradients, hj.UnrolledRK4)
+    else:
+        assert gradients == hj.RK4(scan_kind="bounded")
     named = parse_study(BASE + "[simulation]\nsolver = 'rk4'\n").groups()[0]
-    assert group_config(named).solver == hj.RK4(scan_kind="bounded")
+    assert group_config(named, gradients=True).solver == hj.RK4(scan_kind="bounded")

@@ -23,8 +23,8 @@ fused loops included): flops and bytes per case-step, the achieved GFLOP/s per c
 measured steady throughput, and the kernels of the step (the instructions of the compiled
 entry computation that run code: fusions, dots, custom calls, loops).
 
-Run from the repository root (the host is split into one XLA device per core before JAX
-starts):
+Run from the repository root (the host is split into one XLA device per core, and XLA's
+multi-output fusion is on unless ``--no-fusion``, before JAX starts):
 
     .venv/bin/python experiments/benchmarks/bench_montecarlo.py --n 4096 --out mc.json
 """
@@ -32,10 +32,13 @@ starts):
 from __future__ import annotations
 
 import os
+import sys
 
 import hosmjax as hj  # noqa: E402  (loads no JAX)
 
 hj.split_host_devices()  # one XLA device per core, before JAX starts
+if "--no-fusion" not in sys.argv[1:]:
+    hj.use_multi_output_fusion()  # as the command line has it (`hosmjax bench --no-fusion`)
 
 import argparse  # noqa: E402
 import json  # noqa: E402
@@ -194,6 +197,8 @@ def main(argv=None) -> int:
     p.add_argument("--noise", type=float, default=None,
                    help="measurement noise std on every output [m, rad] (default none)")
     p.add_argument("--out", default="experiments/benchmarks/results/montecarlo.json")
+    p.add_argument("--no-fusion", action="store_true",
+                   help="leave XLA's multi-output fusion off (read before JAX starts)")
     a = p.parse_args(argv)
     if a.noise is not None and not a.noise >= 0:
         p.error(f"--noise must be >= 0 (m, rad); got {a.noise}")
@@ -202,7 +207,8 @@ def main(argv=None) -> int:
     line = roofline(a.n, fastest(rows))
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(dict(jax=jax.__version__, rows=rows, roofline=line), indent=2))
+    out.write_text(json.dumps(dict(jax=jax.__version__, rows=rows, roofline=line,
+                                   xla_multi_output_fusion=hj.multi_output_fusion()), indent=2))
     print(f"wrote {out}")
     return 0
 

@@ -22,8 +22,9 @@ Sections (each measured in this process, float64):
    solver; and the roofline line of its step (flops and bytes per case-step from XLA's cost
    analysis, achieved GFLOP/s per core, kernels per step; `bench_montecarlo.py`).
 
-On a CPU-only machine the host is split into one XLA device per core (set before JAX
-starts; `hosmjax bench` does it). Where JAX sees a GPU the loop section runs there too.
+On a CPU-only machine the host is split into one XLA device per core, and XLA's multi-output
+fusion is on unless ``--no-fusion`` (both set before JAX starts). Where JAX sees a GPU the
+loop section runs there too.
 
     .venv/bin/python experiments/benchmarks/suite.py --out experiments/benchmarks/results/suite.json
     .venv/bin/python experiments/benchmarks/suite.py --quick     # small sizes, a smoke run
@@ -37,6 +38,8 @@ import sys
 import hosmjax as hj  # noqa: E402  (loads no JAX)
 
 hj.split_host_devices()  # one XLA device per core, before JAX starts
+if "--no-fusion" not in sys.argv[1:]:
+    hj.use_multi_output_fusion()  # as the command line has it (`hosmjax bench --no-fusion`)
 
 import argparse  # noqa: E402
 import dataclasses  # noqa: E402
@@ -327,6 +330,8 @@ def main(argv=None) -> int:
     )  # fmt: skip
     p.add_argument("--quick", action="store_true", help="small sizes and horizons (smoke run)")
     p.add_argument("--out", default="experiments/benchmarks/results/suite.json")
+    p.add_argument("--no-fusion", action="store_true",
+                   help="leave XLA's multi-output fusion off (read before JAX starts)")
     a = p.parse_args(argv)
     if a.quick:
         a.sizes, a.duration, a.repeats = [1, 64], 0.05, 1
@@ -334,6 +339,7 @@ def main(argv=None) -> int:
         jax=jax.__version__, backend=jax.default_backend(), cpu_count=os.cpu_count(),
         devices=[str(d) for d in jax.devices()], machine=platform.machine(),
         processor=platform.processor(), hosmjax=hj.__version__,
+        xla_flags=os.environ.get("XLA_FLAGS", ""), xla_multi_output_fusion=hj.multi_output_fusion(),
         load_average=os.getloadavg() if hasattr(os, "getloadavg") else None,
         started=time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     )  # fmt: skip
