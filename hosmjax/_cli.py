@@ -420,9 +420,8 @@ def _compile_cache_option(parser: argparse.ArgumentParser) -> None:
 def _fusion_option(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-fusion", action="store_true",
                         help="leave XLA's multi-output fusion off (by default a command-line "
-                        "run turns it on, unless XLA_FLAGS gives --xla_backend_extra_options: "
-                        "the same results to rounding, faster; the README's performance "
-                        "section)")  # fmt: skip
+                        "run adds it to XLA_FLAGS: the same results to rounding, faster; the "
+                        "README's performance section)")  # fmt: skip
 
 
 def _enable_x64() -> None:

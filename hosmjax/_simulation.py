@@ -156,8 +156,9 @@ class SimulationConfig(eqx.Module):
       `RK4(scan_kind="bounded")`: its stage loop is differentiable in forward and reverse
       mode, and costs no more than the other kinds in the loop). `UnrolledRK4()` takes
       the same steps to rounding with its stages written out: faster forward (the Monte
-      Carlo engine's default, a study's ``simulation.solver = "auto"``), slower in reverse
-      mode; `named_solver` gives either by its study name.
+      Carlo engine's default, a study's ``simulation.solver = "auto"``), and in reverse
+      mode too with XLA's multi-output fusion on (`multi_output_fusion`), slower without
+      it; `named_solver` gives either by its study name.
     - `substeps` $\ge 1$: plant steps per control period (default 1).
     """
 

@@ -27,8 +27,9 @@ Tables and keys (see `QUANTITIES` for shapes, defaults and ranges)::
 
     [study]        name, description, cases, seed, scenario ("a"|"b"|"c"), log_cases
     [simulation]   dt, duration, substeps, solver ("auto"|"rk4"|"unrolled_rk4";
-                   "auto": unrolled in a Monte Carlo study, diffrax's stage loop where
-                   a tuning study takes gradients)                            (static)
+                   "auto": unrolled in a Monte Carlo study, and where a tuning study
+                   takes gradients with XLA's multi-output fusion on; diffrax's stage
+                   loop there without it)                                     (static)
     [loop]         discretization, derivative_source ("observer"|"true"|
                    "finite_difference"|"high_gain"|"extended_state"), inner_state,
                    compensate_disturbance                                     (static)

@@ -23,6 +23,7 @@ def test_bench_quick_writes_the_table(tmp_path):
     assert all(r["case_steps_per_s"] > 0 and r["compile_s"] > 0 for r in data["loop"])
     # the host is split into one device per core, and N = 64 uses them all
     assert max(r["n_devices"] for r in data["loop"]) == len(data["meta"]["devices"])
+    assert data["meta"]["xla_multi_output_fusion"] is True  # as the command line has it
     assert data["lie"]["max_relative_difference"] < 1e-12
     assert data["speedup_vs_numpy"]["ratio"] > 0
     assert {(r["bound"], r["n_cases"]) for r in data["bounds"]} == {

@@ -254,7 +254,11 @@ def bench_tuning(n_cases, duration, repeats, modes=("reverse", "forward")):
     study = dataclasses.replace(study, cases=max(study.cases, -(-n_cases // study.n_points)))
     base, cases, config = hj.study_batch(study, hj.split_indices(study, n_cases))
     cases = hj.shard_cases(cases)  # over every device, as the tuner lays out its batches
-    config = hj.SimulationConfig(dt=config.dt, duration=duration, log_every=1)
+    # the tuner's plant solver (`simulation.solver = "auto"`: `UnrolledRK4` with XLA's
+    # multi-output fusion, diffrax's stage loop without it)
+    config = dataclasses.replace(config, duration=duration)
+    print(f"  plant solver {type(config.solver).__name__}, multi-output fusion "
+          f"{'on' if hj.multi_output_fusion() else 'off'}", flush=True)
     weights = hj.ObjectiveWeights(settle=min(opts["settle"], duration / 2),
                                   chattering_limit=900.0, chattering_penalty=1.0)  # fmt: skip
     gains = hj.TunableGains.paper()
@@ -289,7 +293,8 @@ def bench_tuning(n_cases, duration, repeats, modes=("reverse", "forward")):
         print(f"  {name:32s} {r['ns_per_case_step']:8.0f} ns/case-step = "
               f"{r['multiple_of_exact']:5.2f} x exact; compile {r['compile_s']:5.1f} s; XLA "
               f"memory {r['xla_memory_mib']:7.1f} MiB", flush=True)  # fmt: skip
-    return dict(n_cases=n_cases, duration=duration, tuned=int(flat.size), rows=rows)
+    return dict(n_cases=n_cases, duration=duration, tuned=int(flat.size), rows=rows,
+                plant_solver=type(config.solver).__name__)
 
 
 def bench_numpy(sizes, steps, repeats):
