@@ -360,12 +360,7 @@ def test_without_multi_output_fusion_the_same_study_to_rounding(reference, tmp_p
     assert p.returncode == 0, p.stderr[-2000:]
     ds = read_results(out)
     assert ds.attrs["xla_multi_output_fusion"] == 0
-    for name in ref.data_vars:
-        if ref[name].attrs.get("role") == "metric" and ref[name].dtype.kind == "f":
-            if name != "fail_time":
-                xr.testing.assert_allclose(ds[name], ref[name], rtol=1e-10, atol=0)
-                continue
-        xr.testing.assert_identical(ds[name], ref[name])
+    _assert_same_study(ds, ref, rtol=1e-10, other_attrs=("xla_multi_output_fusion",))
     # the last chunk again, in this process (fusion on)
     (out / "results.nc").unlink()
     (out / "traces.nc").unlink()
@@ -385,14 +380,16 @@ def _xla_compile_times(log: str) -> dict[str, float]:
     return times
 
 
-def _assert_same_study(ds, ref):
-    """Inputs, status codes and failure times bit for bit; the metrics to 1e-12: a program
-    sharded over two devices is compiled differently and may differ in the last bits."""
-    assert ds.attrs == ref.attrs
+def _assert_same_study(ds, ref, rtol=1e-12, other_attrs=()):
+    """Inputs, status codes and failure times bit for bit; the metrics to `rtol` (1e-12: a
+    program sharded over two devices is compiled differently and may differ in the last
+    bits); the attributes equal but for `other_attrs`."""
+    same = lambda attrs: {k: v for k, v in attrs.items() if k not in other_attrs}  # noqa: E731
+    assert same(ds.attrs) == same(ref.attrs)
     for name in ref.data_vars:
         if ref[name].attrs.get("role") == "metric" and ref[name].dtype.kind == "f":
             if name != "fail_time":
-                xr.testing.assert_allclose(ds[name], ref[name], rtol=1e-12, atol=0)
+                xr.testing.assert_allclose(ds[name], ref[name], rtol=rtol, atol=0)
                 continue
         xr.testing.assert_identical(ds[name], ref[name])
 
