@@ -251,6 +251,8 @@ def _cmd_bench(args) -> int:
         raise ValueError(f"--out {args.out!r} exists; pass --force to overwrite it")
     env = dict(os.environ)
     hj.split_host_devices(env, args.devices)
+    if args.no_fusion:
+        _check_fusion_off(env)
     cmd = [sys.executable, str(suite), "--out", args.out]
     for flag in ("sizes", "sections", "duration", "repeats", "tuning_modes"):
         value = getattr(args, flag)
@@ -417,6 +419,15 @@ def _compile_cache_option(parser: argparse.ArgumentParser) -> None:
                         "set, is used instead)")  # fmt: skip
 
 
+def _check_fusion_off(env) -> None:
+    """`--no-fusion` cannot take back the fusion that `XLA_FLAGS` turns on: refuse it."""
+    if hj.multi_output_fusion(env):
+        raise ValueError(
+            f"--no-fusion: XLA_FLAGS turns XLA's multi-output fusion on ({hj.MULTI_OUTPUT_FUSION} "
+            "in --xla_backend_extra_options); remove it there to run without it"
+        )
+
+
 def _fusion_option(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-fusion", action="store_true",
                         help="leave XLA's multi-output fusion off (by default a command-line "
@@ -452,15 +463,18 @@ def main(argv: list[str] | None = None) -> int:
     name = f"hosmjax {args.command}"
     writes_dir = args.command in ("montecarlo", "compare", "tune")  # an --out directory
     process = argv is None and writes_dir
-    if process:
-        # a command-line process, before JAX's backend starts: the Monte Carlo chunks and
-        # the tuning batches are laid out over every core (`run_study`, `shard_cases`), and
-        # XLA fuses a value several loops consume into one loop (`use_multi_output_fusion`)
-        hj.split_host_devices()
-        if not args.no_fusion:
-            hj.use_multi_output_fusion()
-    _enable_x64()
     try:
+        if process:
+            # a command-line process, before JAX's backend starts: the Monte Carlo chunks
+            # and the tuning batches are laid out over every core (`run_study`,
+            # `shard_cases`), and XLA fuses a value several loops consume into one loop
+            # (`use_multi_output_fusion`)
+            hj.split_host_devices()
+            if args.no_fusion:
+                _check_fusion_off(os.environ)
+            else:
+                hj.use_multi_output_fusion()
+        _enable_x64()
         if writes_dir:  # before any work
             hj.check_output_dir(args.out)
         if process and not args.no_compile_cache:  # a resumed or repeated run loads its

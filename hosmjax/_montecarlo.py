@@ -36,7 +36,8 @@ program and agree to about 1e-15 (relative) between differently sharded programs
 compiles with different fusions. XLA's multi-output fusion (`multi_output_fusion`, on in the
 command line's runs) changes the metrics by rounding only; every chunk file records in its
 attribute ``xla_multi_output_fusion`` (0 or 1) whether its process had it on, and a study
-merged from chunks that differ there records ``"mixed"`` and warns.
+merged from chunks that differ there (a chunk of an older version records nothing) records
+``"mixed"`` and warns.
 """
 
 from __future__ import annotations
@@ -875,11 +876,11 @@ def merge_chunks(out: str | os.PathLike, partial: bool = False) -> xr.Dataset:
                    compat="override", join="outer", combine_attrs="override")  # fmt: skip
     _, first = np.unique(ds.case.values, return_index=True)
     ds = ds.isel(case=np.sort(first)).sortby("case")
-    fusion = {p.attrs.get("xla_multi_output_fusion") for p in parts} - {None}
+    fusion = {p.attrs.get("xla_multi_output_fusion") for p in parts}  # None: not recorded
     if len(fusion) > 1:
         ds.attrs["xla_multi_output_fusion"] = "mixed"
-        warnings.warn(f"{out}: some chunks were computed with XLA's multi-output fusion and "
-                      "some without (the same numbers to rounding)", stacklevel=2)  # fmt: skip
+        warnings.warn(f"{out}: the chunks differ in XLA's multi-output fusion (on, off or not "
+                      "recorded; the same numbers to rounding)", stacklevel=2)  # fmt: skip
     if partial:
         ds.attrs["partial"] = 1
         return ds

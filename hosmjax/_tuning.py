@@ -1627,8 +1627,9 @@ def _run_differences(out: Path, record: dict) -> list[str]:
     old = json.loads((out / RUN_FILE).read_text())
     changed = study_differences(old["tuning_file"], record["tuning_file"])
     changed += value_differences(old["overrides"], record["overrides"], prefix="--")
-    # the process's XLA settings (a run recorded before they were kept is taken as it is)
-    return changed + value_differences(old.get("xla", record["xla"]), record["xla"], "XLA ")
+    # the process's XLA settings (a run recorded before they were kept ran without the fusion)
+    before = {"multi_output_fusion": False}
+    return changed + value_differences(old.get("xla", before), record["xla"], "XLA ")
 
 
 def _same_run(out: Path, record: dict) -> bool:

@@ -13,7 +13,7 @@ compilation, so the tests that count compilations count the same.
 
 XLA's multi-output fusion is on for the run, as in the command line's processes
 (`use_multi_output_fusion`), so that the in-process results and those of the commands the
-tests start come from the same programs; `tests/test_host.py` runs a study without it."""
+tests start come from the same programs; `tests/test_montecarlo.py` runs a study without it."""
 
 import atexit
 import os

@@ -2,6 +2,7 @@
 
 import json
 import math
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -16,7 +17,9 @@ def test_bench_quick_writes_the_table(tmp_path):
     out = tmp_path / "suite.json"
     cmd = [sys.executable, "-m", "hosmjax", "bench", "--quick", "--out", str(out),
            "--sections", "loop", "lie", "numpy", "montecarlo"]  # fmt: skip
-    res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, check=False)
+    # without the test run's fusion flag: the suite turns the fusion on itself
+    env = dict(os.environ, XLA_FLAGS="")
+    res = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, check=False)
     assert res.returncode == 0, res.stderr[-2000:]
     data = json.loads(out.read_text())
     assert {r["n_cases"] for r in data["loop"]} == {1, 64}

@@ -193,14 +193,17 @@ def test_tune_refuses_an_existing_run_unless_resumed_or_forced(tmp_path, capsys,
         prepare_tuning_output(study, out, resume=True, steps=2)
     study.write_text(text)
     # XLA's multi-output fusion (on in this run) picks the gradient's plant solver: a run
-    # started with it resumes only with it (a run.json without the record resumes anyway)
+    # started with it resumes only with it; a run.json without the record (an older version,
+    # which ran without the fusion) resumes only without it
+    record = json.loads((out / "run.json").read_text())
+    assert record.pop("xla") == {"multi_output_fusion": True}
     with monkeypatch.context() as m:
         m.setenv("XLA_FLAGS", "")
         with pytest.raises(ValueError, match=r"XLA multi_output_fusion \(True -> False\)"):
             prepare_tuning_output(study, out, resume=True, steps=2)
-        record = json.loads((out / "run.json").read_text())
-        assert record.pop("xla") == {"multi_output_fusion": True}
         (out / "run.json").write_text(json.dumps(record))
+        prepare_tuning_output(study, out, resume=True, steps=2)
+    with pytest.raises(ValueError, match=r"XLA multi_output_fusion \(False -> True\)"):
         prepare_tuning_output(study, out, resume=True, steps=2)
     (out / "jax_cache").mkdir()  # the command line's compilation cache: --force clears it
     (out / "jax_cache" / "entry").write_bytes(b"")
@@ -306,6 +309,21 @@ def test_figures_and_bench_refuse_an_earlier_run_without_force(tmp_path, capfd):
     assert cli_main(["bench", "--quick", "--out", str(tmp_path / "suite.json")]) == 2
     _one_line_error(capfd, "exists", "--force")
     assert (tmp_path / "suite.json").read_text() == "{}"
+
+
+def test_no_fusion_is_refused_where_xla_flags_turn_the_fusion_on(monkeypatch, capsys):
+    """`--no-fusion` cannot take back what ``XLA_FLAGS`` turns on (the test run's flags do):
+    a command-line process refuses it in one line, naming where it comes from."""
+    import hosmjax as hj
+
+    assert hj.multi_output_fusion()
+    monkeypatch.setattr(hj, "split_host_devices", lambda *a: None)  # JAX has started here
+    monkeypatch.setattr("sys.argv", ["hosmjax", "tune", "sweeps/tuning.toml", "--out",
+                                     "unused", "--no-fusion"])  # fmt: skip
+    assert cli_main() == 2
+    _one_line_error(capsys, "--no-fusion", "XLA_FLAGS", hj.MULTI_OUTPUT_FUSION)
+    assert cli_main(["bench", "--no-fusion", "--out", "unused.json"]) == 2
+    _one_line_error(capsys, "--no-fusion", "XLA_FLAGS")
 
 
 @pytest.mark.parametrize("extra, expected", [([], True), (["--no-compile-cache"], False)])

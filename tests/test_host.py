@@ -77,7 +77,12 @@ print(int(hj.multi_output_fusion()), int(tupled))
 
 @pytest.mark.parametrize(
     "flags, expected",
-    [(FLAG, "1 1"), ("", "0 0"), (f"{E}xla_a {E}xla_cpu_use_multi_output_fusion=0", "1 1")],
+    [
+        (FLAG, "1 1"),
+        ("", "0 0"),
+        (f"{E}xla_a {E}xla_cpu_use_multi_output_fusion=0", "1 1"),  # whatever its value
+        (f"{FLAG} {E}xla_a", "1 1"),  # joined, not the last flag's alone
+    ],
 )
 def test_xla_compiles_multi_output_fusions_only_with_the_flag(flags, expected):
     env = dict(os.environ, XLA_FLAGS=flags)

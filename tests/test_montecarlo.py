@@ -366,7 +366,7 @@ def test_without_multi_output_fusion_the_same_study_to_rounding(reference, tmp_p
     (out / "traces.nc").unlink()
     last = sorted((out / "chunks").glob("cases_*.nc"))[-1]
     last.unlink()
-    with pytest.warns(UserWarning, match="multi-output fusion and some without"):
+    with pytest.warns(UserWarning, match="differ in XLA's multi-output fusion"):
         mixed = run_study(parse_study(STUDY), out, chunk_size=CHUNK, resume=True)
     assert mixed.attrs["xla_multi_output_fusion"] == "mixed"
     xr.testing.assert_allclose(mixed.drop_attrs(), ref.drop_attrs(), rtol=1e-10)

@@ -189,7 +189,8 @@ def fastest(rows: list[dict]) -> float:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter,
+                                allow_abbrev=False)  # "--no-fusion" is read before parsing
     p.add_argument("--n", type=int, default=4096)
     p.add_argument("--horizons", type=float, nargs=2, default=[1.0, 5.0])
     p.add_argument("--solvers", nargs="+", default=list(hj.SOLVERS))

@@ -324,7 +324,8 @@ SECTIONS = ("loop", "montecarlo", "stages", "lie", "tuning", "numpy")
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter,
+                                allow_abbrev=False)  # "--no-fusion" is read before parsing
     p.add_argument("--sizes", type=int, nargs="+", default=[1, 64, 1024, 4096, 16384])
     p.add_argument("--duration", type=float, default=0.2, help="simulated seconds (dt = 1e-3)")
     p.add_argument("--repeats", type=int, default=3)
