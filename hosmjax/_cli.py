@@ -251,8 +251,6 @@ def _cmd_bench(args) -> int:
         raise ValueError(f"--out {args.out!r} exists; pass --force to overwrite it")
     env = dict(os.environ)
     hj.split_host_devices(env, args.devices)
-    if args.no_fusion:
-        _check_fusion_off(env)
     cmd = [sys.executable, str(suite), "--out", args.out]
     for flag in ("sizes", "sections", "duration", "repeats", "tuning_modes"):
         value = getattr(args, flag)
@@ -262,6 +260,7 @@ def _cmd_bench(args) -> int:
     if args.quick:
         cmd.append("--quick")
     if args.no_fusion:  # the suite turns XLA's multi-output fusion on otherwise
+        _check_fusion_off(env)
         cmd.append("--no-fusion")
     return subprocess.run(cmd, env=env, check=False).returncode
 

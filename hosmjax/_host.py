@@ -21,14 +21,19 @@ def split_host_devices(env: MutableMapping[str, str] | None = None, n: int | Non
     whether the flag was added. A batch then shards over every core (`run_study`,
     `shard_cases`); see the README's performance section."""
     env = os.environ if env is None else env
-    if "xla_force_host_platform_device_count" in env.get("XLA_FLAGS", ""):
+    present = "xla_force_host_platform_device_count" in env.get("XLA_FLAGS", "")
+    n = n or os.cpu_count() or 1
+    return _add_flag(env, f"--xla_force_host_platform_device_count={n}", present)
+
+
+def _add_flag(env: MutableMapping[str, str], flag: str, present: bool) -> bool:
+    """Append `flag` to the ``XLA_FLAGS`` of `env` unless its setting is `present` there
+    already or, for this process's environment, JAX has started; whether it was added."""
+    if present:
         return False
     if env is os.environ and "jax" in sys.modules:
         return False  # too late for this process: JAX has read its flags
-    n = n or os.cpu_count() or 1
-    env["XLA_FLAGS"] = (
-        env.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={n}"
-    ).strip()
+    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " " + flag).strip()
     return True
 
 
@@ -59,11 +64,4 @@ def use_multi_output_fusion(env: MutableMapping[str, str] | None = None) -> bool
     ``montecarlo``, ``compare``, ``tune`` and ``bench`` call it (``--no-fusion`` skips it:
     XLA's flags can add the option but not take it back)."""
     env = os.environ if env is None else env
-    if multi_output_fusion(env):
-        return False
-    if env is os.environ and "jax" in sys.modules:
-        return False  # too late for this process: JAX has read its flags
-    env["XLA_FLAGS"] = (
-        env.get("XLA_FLAGS", "") + f" {_EXTRA_OPTIONS}{MULTI_OUTPUT_FUSION}"
-    ).strip()
-    return True
+    return _add_flag(env, _EXTRA_OPTIONS + MULTI_OUTPUT_FUSION, multi_output_fusion(env))

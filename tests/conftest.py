@@ -18,13 +18,11 @@ tests start come from the same programs; `tests/test_montecarlo.py` runs a study
 import atexit
 import os
 import shutil
-import sys
 import tempfile
 
 import hosmjax as hj  # loads no JAX
 
-if "jax" not in sys.modules:  # the environment, read when JAX's backend starts
-    hj.use_multi_output_fusion()
+hj.use_multi_output_fusion()  # in the environment, read when JAX's backend starts
 assert hj.multi_output_fusion(), "XLA_FLAGS: the test run needs XLA's multi-output fusion"
 
 import jax  # noqa: E402
