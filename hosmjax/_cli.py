@@ -308,7 +308,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=_cmd_simulate)
 
     t = sub.add_parser(
-        "tune", help="tune the observer and controller gains (gradients, CMA-ES, random search)"
+        "tune", help="tune the observer and controller gains (gradients, CMA-ES, random search, "
+        "gradients then CMA-ES)"
     )
     t.add_argument("study", help="tuning TOML (a Monte Carlo study plus a [tuning] table), "
                    "e.g. sweeps/tuning.toml")  # fmt: skip
@@ -317,7 +318,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="wall-time budget per method [s] (default: tuning.budget_s)")  # fmt: skip
     t.add_argument("--steps", type=int, default=None,
                    help="at most this many gradient iterations")  # fmt: skip
-    t.add_argument("--methods", nargs="+", default=None, choices=("gradient", "cma", "random"),
+    t.add_argument("--methods", nargs="+", default=None,
+                   choices=("gradient", "cma", "random", "hybrid"),
                    help="methods to run (default: tuning.methods)")  # fmt: skip
     t.add_argument("--front", action="store_true",
                    help="trade-off front: tune at each budget of tuning.front_ratios")  # fmt: skip

@@ -77,6 +77,13 @@ constrained optimum), so the FO gradient is then skipped for a number of iterati
 doubles while it keeps failing. The best gains on a validation batch (exact loop) are
 returned.
 
+**Gradients, then CMA-ES** (`tune_hybrid`). The first such back-off is also where the
+surrogate's gradient has stopped paying for itself; the hybrid ends its gradient phase there
+and gives the rest of the budget to CMA-ES, started at the gradient's design with a small
+step size: the population samples the exact loop at a scale where its objective is no
+longer rough, and needs none of the generations that bring CMA-ES there from the paper's
+gains.
+
 **Memory.** Each step is rematerialised in the reverse pass (`jax.checkpoint`): one carry per
 step is kept, and one step's intermediates at a time; `segment` also rematerialises segments
 (one carry per segment, at the price of a second forward replay).
@@ -146,7 +153,7 @@ AGGREGATES = ("mean", "cvar", "smoothmax")
 GRADIENT_MODES = ("reverse", "forward")
 ESTIMATORS = ("first", "blend", "zeroth")
 """`estimate_gradient`: the surrogate's FO gradient, the $\\alpha$-blend, the exact loop's ZO."""
-METHODS = ("gradient", "cma", "random")
+METHODS = ("gradient", "cma", "random", "hybrid")
 
 
 class ObjectiveWeights(eqx.Module):
@@ -907,6 +914,7 @@ def tune_gradient(
     seed: int = 0,
     callback: Callable[[dict], None] | None = None,
     checkpoint: str | Path | None = None,
+    until_stall: bool = False,
 ) -> tuple[TunableGains, list[dict]]:
     """Gradient tuning with exact-loop acceptance (module docstring). Each iteration: the
     gradient by `estimator`, projected under the chattering constraint (`projected_direction`);
@@ -945,7 +953,12 @@ def tune_gradient(
     `checkpoint`: a file the whole state (iterate, optimiser and line-search state, random
     key, history, best gains) is written to after every iteration; if it exists, the run
     continues from it, with the same numbers as an uninterrupted run (the wall-time budget
-    counts the time before the interruption)."""
+    counts the time before the interruption).
+
+    `until_stall`: end the run at the first iteration where the FO gradient is backed off
+    (its pathwise derivative exploded or was not finite, or two line searches along it
+    failed), the row of that iteration marked `stalled` (`tune_hybrid` goes on from there
+    without gradients)."""
     _check_budget(budget_s, steps)
     check_choice("estimator", estimator, ESTIMATORS)
     check_range("correction", correction, low=0.0, high=1.0, low_inclusive=True)
@@ -1024,13 +1037,16 @@ def tune_gradient(
                    backoff=backoff, w=w, chattering=chattering)  # fmt: skip
         ev.save(jax.device_get(loc))
 
+    def stopped():  # at a stall, with `until_stall` (also when resumed there)
+        return until_stall and bool(ev.history) and ev.history[-1].get("stalled", False)
+
     if saved is None:
         save()
-    while _budget_left(ev, budget_s, k, steps):
+    while _budget_left(ev, budget_s, k, steps) and not stopped():
         k += 1
         key, sub = jax.random.split(key)
         which = estimator
-        exploded = False
+        exploded = stalled = False
         if skip_first > 0 and estimator != "zeroth":
             skip_first -= 1
             which = "zeroth"  # backing off from an exploded or failed pathwise derivative
@@ -1044,17 +1060,19 @@ def tune_gradient(
                 exploded = int(est["clipped"]) > explode * ev.n_train or not norm < 1e3 * norm0
                 if exploded:  # the pathwise derivative exploded: the exact loop's ZO
                     which = "zeroth"
-                    skip_first, backoff = backoff, 2 * backoff
+                    skip_first, backoff, stalled = backoff, 2 * backoff, True
         else:
             g, projected, est = last
         if which == "zeroth" and estimator != "zeroth":
             g, projected, est = estimate(v, sub, w, train, "zeroth")
             ev.sims += 2.0
         if not bool(jnp.all(jnp.isfinite(g))):
-            ev.record(step=k, train=value, accepted=False, note="non-finite gradient")
             rejected, last = rejected + 1, None
-            if which == "first":  # the same at this design: back off from it
+            stalled = which == "first"
+            if stalled:  # the same at this design: back off from it
                 skip_first, backoff = backoff, 2 * backoff
+            ev.record(step=k, train=value, accepted=False, note="non-finite gradient",
+                      **({"stalled": True} if stalled and until_stall else {}))  # fmt: skip
             save()
             continue
         normal = jnp.where(jnp.isfinite(est["chattering_grad"]), est["chattering_grad"], 0.0)
@@ -1097,12 +1115,14 @@ def tune_gradient(
             rejected += 1
             last = (g, projected, est)
             if rejected >= 2:  # not a descent direction of the exact loop: back off from it
-                skip_first, backoff = backoff, 2 * backoff
+                skip_first, backoff, stalled = backoff, 2 * backoff, True
         if float(lr) < min_step_scale:  # the line search's step has shrunk to nothing
             with jax.numpy_dtype_promotion("standard"):
                 state = _on_host(opt.init(v))
             row["restarted"] = True
         row["train"] = value
+        if stalled and until_stall:
+            row["stalled"] = True
         ev.record(**row)
         save()
     if not ev.finished:
@@ -1159,6 +1179,73 @@ def tune_cma(
     if saved is None:
         save(gen, best_train)
     return _population_loop(ev, budget_s, generations, gen, best_train, es.ask, tell, save)
+
+
+def tune_hybrid(
+    tuner: Tuner,
+    gains: TunableGains,
+    train: Case,
+    valid: Case,
+    *,
+    budget_s: float | None = None,
+    steps: int | None = None,
+    generations: int | None = None,
+    sigma0: float = 0.1,
+    popsize: int | None = None,
+    mask: TunableGains | None = None,
+    seed: int = 0,
+    callback: Callable[[dict], None] | None = None,
+    checkpoint: str | Path | None = None,
+    **gradient_options,
+) -> tuple[TunableGains, list[dict]]:
+    """Gradients while they descend, CMA-ES from where they stall: `tune_gradient` with
+    `until_stall` (the first back-off of its FO gradient ends it), then `tune_cma` started at
+    its best validated design with step size `sigma0` in the same coordinates, for what is
+    left of `budget_s` (or `generations`), on the same batches. The gradient phase takes
+    `steps` and every other option of `tune_gradient` by keyword (`gradient_options`).
+
+    Where the surrogate's gradient stops being a descent direction of the exact loop (the
+    README's tuning section: late in a run the exact objective is rough at the scale of the
+    line search's steps, and its tracking gradient is biased), a population method that
+    samples at a larger scale still descends; started from the gradient's design it needs
+    none of the generations that bring CMA-ES there from the paper's gains. The CMA-ES phase
+    validates its starting design first, so the result is never worse on the validation
+    batch than the gradient phase's. The history is the two phases' rows (`phase`), the
+    second's wall time and simulations counted on from the first's. `checkpoint`: as in
+    `tune_gradient`, one file per phase (``NAME.gradient.pkl``, ``NAME.cma.pkl``)."""
+    _check_budget(budget_s, steps)
+    _check_budget(None, generations, "generations")
+    if budget_s is None and steps is None:
+        raise ValueError("tune_hybrid needs budget_s or steps (the gradient phase's end)")
+    check_range("sigma0", sigma0, low=0.0)
+    files = {}
+    if checkpoint is not None:
+        checkpoint = Path(checkpoint)
+        files = {p: checkpoint.with_name(f"{checkpoint.stem}.{p}{checkpoint.suffix}")
+                 for p in ("gradient", "cma")}  # fmt: skip
+    def phase(name, wall=0.0, sims=0.0):  # a row of the run: its phase, its time and sims
+        return lambda row: dict(row, wall=row["wall"] + wall, sims=row["sims"] + sims,
+                                phase=name)  # fmt: skip
+
+    def report(mark):
+        return None if callback is None else lambda row: callback(mark(row))
+
+    g, first = tune_gradient(tuner, gains, train, valid, budget_s=budget_s, steps=steps,
+                             mask=mask, seed=seed, callback=report(phase("gradient")),
+                             checkpoint=files.get("gradient"), until_stall=True,
+                             **gradient_options)  # fmt: skip
+    first = [phase("gradient")(r) for r in first]
+    wall, sims = first[-1]["wall"], first[-1]["sims"]
+    left = None if budget_s is None else budget_s - wall
+    if not first[-1].get("stalled", False) or (left is not None and left <= 0) or (
+            left is None and generations is None):  # fmt: skip
+        return g, first
+
+    shifted = phase("cma", wall, sims)
+    g, second = tune_cma(tuner, g, train, valid, budget_s=left, generations=generations,
+                         sigma0=sigma0, popsize=popsize, mask=mask, seed=seed,
+                         callback=report(shifted), checkpoint=files.get("cma"))  # fmt: skip
+    return g, first + [shifted(r) for r in second]
 
 
 def _population_loop(ev, budget_s, limit, count, best_train, ask, tell, save):
@@ -1254,6 +1341,7 @@ TUNING_KEYS = {
     "methods": (list, METHODS, None),
     "cma_popsize": (int, (2, True), None),
     "cma_sigma": (float, (0.0, False), None),
+    "hybrid_sigma": (float, (0.0, False), None),
     "random_sigma": (float, (0.0, False), None),
     "random_batch": (int, (1, True), None),
     "w_tracking": (float, (0.0, True), None),
@@ -1273,8 +1361,8 @@ TUNING_DEFAULTS = dict(
     steps=None, step_size=0.5, estimator="first", zeroth_order_sigma=0.05, gradient_clip=1e3,
     chattering_correction=0.998, eval_every=1, smoothing=100.0, smoothing_mode="relative",
     segment=None, aggregate="mean", level=0.9, mode="reverse", per_axis=False,
-    methods=list(METHODS), cma_popsize=None,
-    cma_sigma=0.3, random_sigma=0.3, random_batch=8, w_tracking=1.0, w_estimation=0.0, w_effort=0.0,
+    methods=["gradient", "cma", "random"], cma_popsize=None, cma_sigma=0.3, hybrid_sigma=0.1,
+    random_sigma=0.3, random_batch=8, w_tracking=1.0, w_estimation=0.0, w_effort=0.0,
     w_chattering=0.0, w_failure=10.0, settle=2.0, chattering_ratio=1.2, chattering_penalty=1.0,
     front_ratios=[1.0, 1.2, 1.5, 2.0], tune=["gamma", "alpha", "position_poles", "yaw_poles"],
 )  # fmt: skip
@@ -1566,6 +1654,14 @@ def run_methods(problem: TuningProblem, *, weights: ObjectiveWeights | None = No
                 correction=o["chattering_correction"],
                 eval_every=o["eval_every"], callback=say(method), **common,
             )  # fmt: skip
+        elif method == "hybrid":
+            g, hist = tune_hybrid(
+                tuner, problem.start, problem.train, problem.valid, steps=o["steps"],
+                sigma0=o["hybrid_sigma"], popsize=o["cma_popsize"], step_size=o["step_size"],
+                estimator=o["estimator"], sigma=o["zeroth_order_sigma"],
+                clip=o["gradient_clip"], correction=o["chattering_correction"],
+                eval_every=o["eval_every"], callback=say(method), **common,
+            )  # fmt: skip
         elif method == "cma":
             g, hist = tune_cma(
                 tuner, problem.start, problem.train, problem.valid, sigma0=o["cma_sigma"],
@@ -1688,13 +1784,13 @@ def prepare_tuning_output(path: str | Path, out: str | Path, resume: bool = Fals
 def run_tuning(path: str | Path, out: str | Path, *, progress: bool = True, resume: bool = False,
                force: bool = False, plant=None, **overrides) -> dict:  # fmt: skip
     """The whole tuning study of a file: every method of `tuning.methods` (gradient, CMA-ES,
-    random search) from the paper's gains for the same wall-time budget, then a held-out
-    exact-loop comparison with the paper's gains on cases drawn with another seed. Writes the
-    gains files, `tuning.json` (options, histories, held-out rows), `comparison.md` and the
-    convergence plots (against wall time and simulations) to `out`, and every method's
-    checkpoint as it goes (`run_methods`): `resume` continues an interrupted run
-    (`prepare_tuning_output`). `plant`: a true plant of one's own (`tuning_problem`); a
-    resumed run must be given the same one."""
+    random search, the hybrid of gradients and CMA-ES) from the paper's gains for the same
+    wall-time budget, then a held-out exact-loop comparison with the paper's gains on cases
+    drawn with another seed. Writes the gains files, `tuning.json` (options, histories,
+    held-out rows), `comparison.md` and the convergence plots (against wall time and
+    simulations) to `out`, and every method's checkpoint as it goes (`run_methods`): `resume`
+    continues an interrupted run (`prepare_tuning_output`). `plant`: a true plant of one's own
+    (`tuning_problem`); a resumed run must be given the same one."""
     out = Path(out)
     prepare_tuning_output(path, out, resume, force, **overrides)
     t0 = time.perf_counter()

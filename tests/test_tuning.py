@@ -58,6 +58,8 @@ def test_tuning_file_is_validated():
     with pytest.raises(ValueError, match="tuning.chattering_correction must lie in"):
         parse_tuning(STUDY.replace("chattering_correction = 0.998", "chattering_correction = 1.5"))
     assert parse_tuning(STUDY)[0]["chattering_correction"] == 0.998
+    with pytest.raises(ValueError, match="tuning.hybrid_sigma must lie in \\(0.0, inf\\)"):
+        parse_tuning(STUDY.replace("hybrid_sigma = 0.1", "hybrid_sigma = 0.0"))
 
 
 def test_study_batch_joins_both_readings_and_splits_evenly():
@@ -447,6 +449,44 @@ def test_a_failing_first_order_gradient_is_reused_and_backed_off(small_problem):
     # the line search went on from its shortened step along the reused gradient
     assert first[1]["step_scale"] < first[0]["step_scale"]
 
+
+
+def test_hybrid_goes_on_with_cma_es_where_the_gradient_stalls(small_problem, tmp_path):
+    """`tune_hybrid`: the gradient phase ends at the first back-off of its FO gradient (here
+    every step is taken uphill: two failed line searches), CMA-ES goes on from its best
+    validated design, the second phase's wall time and simulations counted on from the
+    first's; the result is the best validated design of the whole run, and a run interrupted
+    in its CMA-ES phase resumes to the same result and history."""
+    cases, cfg, weights = small_problem
+    tuner = hj.Tuner(base=hj.paper_loop(), config=cfg, weights=weights, segment=50)
+    paper = hj.TunableGains.paper()
+    kw = dict(steps=7, generations=2, popsize=4, mask=MASK,
+              optimizer=optax.normalize_by_update_norm(0.5))  # fmt: skip
+    best, history = hj.tune_hybrid(tuner, paper, cases, cases, **kw)
+    phases = [r["phase"] for r in history]
+    assert phases == ["gradient"] * 3 + ["cma"] * 3, history
+    grad, cma = history[:3], history[3:]
+    assert grad[-1]["stalled"] and not any(r.get("stalled") for r in grad[:-1])
+    assert [r["step"] for r in cma] == [0, 1, 2]
+    walls, sims = [r["wall"] for r in history], [r["sims"] for r in history]
+    assert np.all(np.diff(walls) > 0) and np.all(np.diff(sims) > 0)
+    # CMA-ES starts from the gradient phase's best validated design (the paper's here)
+    assert cma[0]["train"] == grad[0]["train"] and cma[0]["valid"] == grad[0]["valid"]
+    exact = eqx.filter_jit(tuner.exact_loss)
+    valid = [r["valid"] for r in history if "valid" in r]
+    assert float(exact(best, cases)) == pytest.approx(min(valid), rel=1e-12)
+    # interrupted at the second generation, resumed from the two phases' checkpoints
+    ckpt = tmp_path / "hybrid.pkl"
+    stop = lambda row: _Interrupt(2)(row) if row["phase"] == "cma" else None  # noqa: E731
+    with pytest.raises(KeyboardInterrupt):
+        hj.tune_hybrid(tuner, paper, cases, cases, checkpoint=ckpt, callback=stop, **kw)
+    assert (tmp_path / "hybrid.gradient.pkl").exists() and (tmp_path / "hybrid.cma.pkl").exists()
+    got, hist = hj.tune_hybrid(tuner, paper, cases, cases, checkpoint=ckpt, **kw)
+    strip = lambda h: [{k: v for k, v in r.items() if k != "wall"} for r in h]  # noqa: E731
+    assert json.dumps(strip(hist)) == json.dumps(strip(history))
+    assert eqx.tree_equal(got, best)
+    with pytest.raises(ValueError, match="budget_s or steps"):
+        hj.tune_hybrid(tuner, paper, cases, cases, steps=None)
 
 
 def test_an_interrupt_inside_the_line_search_is_raised_as_itself(small_problem, tmp_path,
