@@ -1644,24 +1644,18 @@ def run_methods(problem: TuningProblem, *, weights: ObjectiveWeights | None = No
 
         return cb
 
+    gradient = dict(steps=o["steps"], step_size=o["step_size"], estimator=o["estimator"],
+                    sigma=o["zeroth_order_sigma"], clip=o["gradient_clip"],
+                    correction=o["chattering_correction"], eval_every=o["eval_every"])  # fmt: skip
     for method in o["methods"]:
         common["checkpoint"] = None if out is None else out / f"checkpoint_{method}.pkl"
         if method == "gradient":
-            g, hist = tune_gradient(
-                tuner, problem.start, problem.train, problem.valid, steps=o["steps"],
-                step_size=o["step_size"], estimator=o["estimator"],
-                sigma=o["zeroth_order_sigma"], clip=o["gradient_clip"],
-                correction=o["chattering_correction"],
-                eval_every=o["eval_every"], callback=say(method), **common,
-            )  # fmt: skip
+            g, hist = tune_gradient(tuner, problem.start, problem.train, problem.valid,
+                                    callback=say(method), **gradient, **common)  # fmt: skip
         elif method == "hybrid":
-            g, hist = tune_hybrid(
-                tuner, problem.start, problem.train, problem.valid, steps=o["steps"],
-                sigma0=o["hybrid_sigma"], popsize=o["cma_popsize"], step_size=o["step_size"],
-                estimator=o["estimator"], sigma=o["zeroth_order_sigma"],
-                clip=o["gradient_clip"], correction=o["chattering_correction"],
-                eval_every=o["eval_every"], callback=say(method), **common,
-            )  # fmt: skip
+            g, hist = tune_hybrid(tuner, problem.start, problem.train, problem.valid,
+                                  sigma0=o["hybrid_sigma"], popsize=o["cma_popsize"],
+                                  callback=say(method), **gradient, **common)  # fmt: skip
         elif method == "cma":
             g, hist = tune_cma(
                 tuner, problem.start, problem.train, problem.valid, sigma0=o["cma_sigma"],
