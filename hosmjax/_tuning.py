@@ -1223,6 +1223,7 @@ def tune_hybrid(
         checkpoint = Path(checkpoint)
         files = {p: checkpoint.with_name(f"{checkpoint.stem}.{p}{checkpoint.suffix}")
                  for p in ("gradient", "cma")}  # fmt: skip
+
     def phase(name, wall=0.0, sims=0.0):  # a row of the run: its phase, its time and sims
         return lambda row: dict(row, wall=row["wall"] + wall, sims=row["sims"] + sims,
                                 phase=name)  # fmt: skip
