@@ -1,6 +1,7 @@
 """The command line's one error path: expected failures print one line naming the file or
 option and exit with 2 (130 for Ctrl-C), outputs are checked before any work."""
 
+import argparse
 import json
 import os
 
@@ -346,3 +347,14 @@ def test_a_command_line_process_keeps_its_programs_in_out(monkeypatch, tmp_path,
     assert cli_main(argv) == 2
     _one_line_error(capsys, "--steps")
     assert len(asked) == int(expected)
+
+
+def test_tune_methods_are_the_library_methods():
+    """`hosmjax tune --methods` spells its choices out (the parser is built before JAX is
+    imported); they are the tuning module's methods, none missing and none extra."""
+    from hosmjax._tuning import METHODS
+
+    commands = next(a for a in _cli.build_parser()._actions
+                    if isinstance(a, argparse._SubParsersAction))  # fmt: skip
+    methods = next(a for a in commands.choices["tune"]._actions if a.dest == "methods")
+    assert tuple(methods.choices) == METHODS
